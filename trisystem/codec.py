@@ -1,0 +1,181 @@
+"""Conversions between numpy / robot dataclasses and the ``trisystem.v1`` messages, with validation.
+
+Every decode checks what it is given and raises ``CodecError`` (a ``ValueError``) whose message names the
+problem, so servers can answer INVALID_ARGUMENT with it. No pickle anywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+import cv2
+import numpy as np
+
+from robot_agent.robot import ObjectPose, PrivilegedTruth, RobotObservation
+from trisystem.v1 import common_pb2 as pb
+
+ALLOWED_DTYPES = ("float32", "float64", "uint8", "int32", "int64")
+
+
+class CodecError(ValueError):
+    """A message that cannot be decoded; the text says what was wrong."""
+
+
+def tensor_to_proto(array: np.ndarray) -> pb.Tensor:
+    """Encode an array as row-major little-endian bytes + shape + dtype."""
+    a = np.ascontiguousarray(array)
+    if a.dtype.name not in ALLOWED_DTYPES:
+        raise CodecError(f"dtype {a.dtype.name} not allowed; use one of {ALLOWED_DTYPES}")
+    return pb.Tensor(data=a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes(), shape=list(a.shape),
+                     dtype=a.dtype.name)
+
+
+def tensor_from_proto(t: pb.Tensor, *, name: str = "tensor", shape: tuple[int | None, ...] | None = None,
+                      dtype: str | None = None, finite: bool = True) -> np.ndarray:
+    """Decode a tensor, checking dtype, byte count, expected shape (None = any size) and finiteness."""
+    if t.dtype not in ALLOWED_DTYPES:
+        raise CodecError(f"{name}: dtype {t.dtype!r} not allowed; use one of {ALLOWED_DTYPES}")
+    if dtype is not None and t.dtype != dtype:
+        raise CodecError(f"{name}: dtype {t.dtype} given, {dtype} expected")
+    dims = tuple(int(d) for d in t.shape)
+    if any(d < 0 for d in dims):
+        raise CodecError(f"{name}: negative dimension in shape {dims}")
+    if shape is not None and (len(dims) != len(shape)
+                              or any(e is not None and e != d for e, d in zip(shape, dims, strict=True))):
+        raise CodecError(f"{name}: shape {dims} given, {shape} expected")
+    dt = np.dtype(t.dtype).newbyteorder("<")
+    expected = int(np.prod(dims, dtype=np.int64)) * dt.itemsize
+    if len(t.data) != expected:
+        raise CodecError(f"{name}: {len(t.data)} bytes for shape {dims} of {t.dtype} ({expected} expected)")
+    a = np.frombuffer(t.data, dtype=dt).reshape(dims).astype(t.dtype, copy=False)
+    if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise CodecError(f"{name}: contains NaN or inf")
+    return a
+
+
+def image_to_proto(camera: str, frame: np.ndarray, *, jpeg_quality: int | None = None) -> pb.Image:
+    """Encode an H x W x 3 uint8 RGB frame raw (default) or as JPEG."""
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise CodecError(f"camera {camera}: frame must be H x W x 3 uint8, got {frame.shape} {frame.dtype}")
+    if jpeg_quality is None:
+        h, w, c = frame.shape
+        return pb.Image(camera=camera, raw=pb.RawFrame(data=np.ascontiguousarray(frame).tobytes(), height=h,
+                                                       width=w, channels=c))
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    if not ok:
+        raise CodecError(f"camera {camera}: JPEG encoding failed")
+    return pb.Image(camera=camera, jpeg=buf.tobytes())
+
+
+def image_from_proto(img: pb.Image) -> np.ndarray:
+    """Decode a frame to H x W x 3 uint8 RGB; truncated or corrupt data raises ``CodecError``."""
+    kind = img.WhichOneof("payload")
+    if kind == "raw":
+        r = img.raw
+        if r.channels != 3 or r.height <= 0 or r.width <= 0:
+            raise CodecError(f"camera {img.camera}: raw frame {r.height}x{r.width}x{r.channels}, need HxWx3")
+        expected = r.height * r.width * r.channels
+        if len(r.data) != expected:
+            raise CodecError(f"camera {img.camera}: raw frame has {len(r.data)} bytes, {expected} expected "
+                             f"for {r.height}x{r.width}x3 (truncated?)")
+        return np.frombuffer(r.data, dtype=np.uint8).reshape(r.height, r.width, 3)
+    if kind == "jpeg":
+        decoded = cv2.imdecode(np.frombuffer(img.jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if decoded is None:
+            raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt)")
+        return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+    raise CodecError(f"camera {img.camera}: image has no payload")
+
+
+def truth_to_proto(truth: PrivilegedTruth) -> pb.PrivilegedTruth:
+    """Encode the twin's privileged truth."""
+    return pb.PrivilegedTruth(
+        scenario=truth.scenario,
+        objects=[pb.ObjectPose(name=o.name, position=list(o.position), quaternion=list(o.quaternion))
+                 for o in truth.objects],
+        subtask_in_progress=truth.subtask_in_progress,
+        completed_subtasks=list(truth.completed_subtasks),
+        fallen_objects=list(truth.fallen_objects),
+        task_success=truth.task_success,
+        sim_time=truth.sim_time,
+    )
+
+
+def truth_from_proto(t: pb.PrivilegedTruth) -> PrivilegedTruth:
+    """Decode the twin's privileged truth, checking each pose."""
+    objects = []
+    for o in t.objects:
+        if len(o.position) != 3 or len(o.quaternion) != 4:
+            raise CodecError(f"privileged object {o.name!r}: position needs 3 and quaternion 4 numbers")
+        if not (np.isfinite(o.position).all() and np.isfinite(o.quaternion).all()):
+            raise CodecError(f"privileged object {o.name!r}: pose contains NaN or inf")
+        objects.append(ObjectPose(o.name, tuple(o.position), tuple(o.quaternion)))  # type: ignore[arg-type]
+    return PrivilegedTruth(
+        scenario=t.scenario,
+        objects=tuple(objects),
+        subtask_in_progress=t.subtask_in_progress,
+        completed_subtasks=tuple(t.completed_subtasks),
+        fallen_objects=tuple(t.fallen_objects),
+        task_success=t.task_success,
+        sim_time=t.sim_time,
+    )
+
+
+def observation_to_proto(obs: RobotObservation, *, robot_id: str, seq: int, capture_time: float,
+                         actions_buffered: int = 0, epoch_executing: int = 0,
+                         jpeg_quality: int | None = None) -> pb.Observation:
+    """Encode a robot observation for the wire."""
+    msg = pb.Observation(
+        robot_id=robot_id, seq=seq, capture_time=capture_time,
+        images=[image_to_proto(cam, frame, jpeg_quality=jpeg_quality) for cam, frame in obs.images.items()],
+        state=tensor_to_proto(np.asarray(obs.state, dtype=np.float32)),
+        actions_buffered=actions_buffered, epoch_executing=epoch_executing,
+    )
+    if obs.privileged is not None:
+        msg.privileged.CopyFrom(truth_to_proto(obs.privileged))
+    return msg
+
+
+def observation_from_proto(msg: pb.Observation, *, cameras: Iterable[str] | None = None,
+                           state_dim: int = 14, image_size: int | None = None) -> RobotObservation:
+    """Decode and validate an observation: known cameras only, frame size, state shape and finiteness."""
+    known = tuple(cameras) if cameras is not None else None
+    images: dict[str, np.ndarray] = {}
+    for img in msg.images:
+        if known is not None and img.camera not in known:
+            raise CodecError(f"unknown camera {img.camera!r}; expected one of {list(known)}")
+        if img.camera in images:
+            raise CodecError(f"camera {img.camera!r} appears twice")
+        frame = image_from_proto(img)
+        if image_size is not None and frame.shape[:2] != (image_size, image_size):
+            raise CodecError(f"camera {img.camera}: frame {frame.shape[0]}x{frame.shape[1]}, "
+                             f"{image_size}x{image_size} expected")
+        images[img.camera] = frame
+    if not msg.HasField("state"):
+        raise CodecError("observation has no state")
+    state = tensor_from_proto(msg.state, name="state", shape=(state_dim,), dtype="float32")
+    privileged = truth_from_proto(msg.privileged) if msg.HasField("privileged") else None
+    return RobotObservation(images=images, state=state, privileged=privileged)
+
+
+def chunk_to_proto(actions: np.ndarray, *, epoch: int, observation_seq: int, dt: float, model_seconds: float,
+                   subtask: str) -> pb.ActionChunk:
+    """Encode an (H, action_dim) float32 action chunk."""
+    a = np.asarray(actions, dtype=np.float32)
+    if a.ndim != 2:
+        raise CodecError(f"action chunk must be (H, action_dim), got shape {a.shape}")
+    return pb.ActionChunk(actions=tensor_to_proto(a), epoch=epoch, observation_seq=observation_seq, dt=dt,
+                          model_seconds=model_seconds, subtask=subtask)
+
+
+def chunk_from_proto(msg: pb.ActionChunk, *, action_dim: int = 14) -> np.ndarray:
+    """Decode an action chunk, checking its shape, dtype and finiteness."""
+    return tensor_from_proto(msg.actions, name="action chunk", shape=(None, action_dim), dtype="float32")
+
+
+def frames_by_camera(images: Mapping[str, np.ndarray], cameras: Iterable[str]) -> list[np.ndarray]:
+    """The frames in the order of ``cameras``; ``CodecError`` naming any missing camera."""
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise CodecError(f"observation lacks cameras {missing}")
+    return [images[c] for c in cameras]
