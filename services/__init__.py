@@ -1,0 +1,1 @@
+"""The three model servers (Brain, Cerebellum, Critic) and their shared plumbing."""

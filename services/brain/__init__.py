@@ -1,0 +1,1 @@
+"""System Two, the Brain: names the next subtask."""

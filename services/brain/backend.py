@@ -1,0 +1,21 @@
+"""The Brain's plug-in interface and registry."""
+
+from __future__ import annotations
+
+import abc
+
+from robot_agent.robot import RobotObservation
+from services.common.backend import Backend
+
+# name -> "module:Class"; a backend's module is imported only when chosen.
+BACKENDS: dict[str, str] = {
+    "oracle": "services.brain.oracle:OracleBrain",
+}
+
+
+class BrainBackend(Backend):
+    """g_t ~ pi(. | O_t, l, m): the next subtask from the observation, instruction and memory."""
+
+    @abc.abstractmethod
+    def plan(self, obs: RobotObservation, instruction: str, memory: str) -> str:
+        """The next subtask string (one of the task vocabulary, or its terminal string). ``memory`` "" is None."""

@@ -1,0 +1,1 @@
+"""System One, the Cerebellum: turns the active subtask into an action chunk."""

@@ -1,0 +1,24 @@
+"""The Cerebellum's plug-in interface and registry."""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from robot_agent.robot import RobotObservation
+from services.common.backend import Backend
+
+BACKENDS: dict[str, str] = {
+    "scripted": "services.cerebellum.scripted:ScriptedCerebellum",
+}
+
+DEFAULT_HORIZON = 50
+
+
+class CerebellumBackend(Backend):
+    """A_t ~ pi(. | O_t, g_t, s_t): an (H, action_dim) chunk of joint-position targets."""
+
+    @abc.abstractmethod
+    def act(self, obs: RobotObservation, subtask: str, horizon: int) -> np.ndarray:
+        """An ``(horizon, action_dim)`` float32 chunk for ``subtask`` from observation ``obs``."""

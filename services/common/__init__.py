@@ -1,0 +1,1 @@
+"""Plumbing shared by the three model servers: bootstrap, health, metrics, backend registry."""

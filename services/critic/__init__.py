@@ -1,0 +1,1 @@
+"""System Three, the Critic: progress bin or <aci> for the active subtask."""
