@@ -1,0 +1,6 @@
+"""Suite-wide settings: headless MuJoCo rendering before anything imports mujoco."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

@@ -1,0 +1,52 @@
+"""``trisystem bench``: runs every part's benchmarks and keeps their figures as JSON.
+
+Each part has a ``bench.py`` with ``run() -> dict`` that prints its figures as it goes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+PARTS: dict[str, str] = {
+    "twin": "robot_agent.twin.bench",
+    "scheduler": "orchestrator.bench",
+    "transport": "robot_agent.bench",
+}
+
+
+def register(parser: argparse.ArgumentParser, name: str) -> None:
+    """Arguments of ``trisystem bench``."""
+    parser.add_argument("--only", choices=sorted(PARTS), action="append", help="run only these parts")
+    parser.add_argument("--json", type=Path, default=Path("bench/results/latest.json"), help="where to write")
+    parser.set_defaults(func=_main)
+
+
+def _jsonable(x: object) -> object:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _main(args: argparse.Namespace) -> int:
+    results: dict[str, object] = {
+        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    for part in args.only or list(PARTS):
+        print(f"== {part} ==", flush=True)
+        results[part] = importlib.import_module(PARTS[part]).run()
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(_jsonable(results), indent=2) + "\n")
+    print(f"figures written to {args.json}")
+    return 0
