@@ -1,0 +1,84 @@
+"""The two-stage annotation of one recorded episode: kinematic keyframes, then retrieval of each interval's label."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from annotation.keyframes import Candidate, KeyframeConfig, propose_keyframes
+from annotation.kinematics import EndEffectorFK, grippers
+from annotation.retrieval import CAMERAS, RetrievalBackend
+from annotation.segments import Segment, merge_labels, to_frames
+
+FramesAt = Callable[[Sequence[int]], list[dict[str, np.ndarray]]]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Both stages' settings."""
+
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    samples_per_interval: int = 3  # frames scored per interval between keyframes, spread evenly inside it
+
+
+@dataclass
+class EpisodeAnnotation:
+    """What the pipeline found in one episode."""
+
+    n_frames: int
+    candidates: list[Candidate]
+    starts: list[int]  # interval starts: every keyframe but the last frame
+    labels: list[str]  # retrieved label per interval
+    segments: list[Segment]
+
+    @property
+    def frame_labels(self) -> list[str]:
+        return to_frames(self.segments, self.n_frames)
+
+    @property
+    def kinematic_segments(self) -> list[Segment]:
+        """Kinematics alone: every keyframe starts a segment (labels unknown, so boundaries only)."""
+        bounds = self.starts + [self.n_frames]
+        return [Segment(a, b, f"#{i}") for i, (a, b) in enumerate(zip(bounds, bounds[1:], strict=False))]
+
+
+def sample_frames(starts: Sequence[int], n_frames: int, per_interval: int) -> list[list[int]]:
+    """Frame indices scored for each interval [starts[i], starts[i+1]), evenly spread inside it."""
+    bounds = list(starts) + [n_frames]
+    out = []
+    for a, b in zip(bounds, bounds[1:], strict=False):
+        k = min(per_interval, b - a)
+        out.append(sorted({int(a + (b - a) * (j + 0.5) / k) for j in range(k)}))
+    return out
+
+
+def annotate_states(states: np.ndarray, frames_at: FramesAt, backend: RetrievalBackend, texts: Sequence[str],
+                    fk: EndEffectorFK, config: PipelineConfig = PipelineConfig()) -> EpisodeAnnotation:
+    """Annotate one episode from its (T, 14) joint states; ``frames_at(indices)`` returns the camera views
+    ({camera: frame}) of those frame indices."""
+    n = len(states)
+    candidates = propose_keyframes(fk(states), grippers(states), config.keyframes)
+    starts = [c.frame for c in candidates if c.frame < n - 1] or [0]
+    picks = sample_frames(starts, n, config.samples_per_interval)
+    flat = [i for p in picks for i in p]
+    scores = backend.score(frames_at(flat), texts)
+    labels, row = [], 0
+    for p in picks:
+        labels.append(texts[int(scores[row:row + len(p)].mean(axis=0).argmax())])
+        row += len(p)
+    return EpisodeAnnotation(n, candidates, starts, labels, merge_labels(starts, labels, n))
+
+
+def video_sampler(episode, cameras: Sequence[str] = CAMERAS) -> FramesAt:
+    """A ``frames_at`` for a recorded episode: decodes each camera once and keeps only the asked-for frames."""
+    def frames_at(indices: Sequence[int]) -> list[dict[str, np.ndarray]]:
+        wanted = set(indices)
+        picked: dict[str, dict[int, np.ndarray]] = {c: {} for c in cameras}
+        for c in cameras:
+            for t, frame in enumerate(episode.frames(c)):
+                if t in wanted:
+                    picked[c][t] = frame
+        return [{c: picked[c][i] for c in cameras} for i in indices]
+    return frames_at
