@@ -72,8 +72,9 @@ class DualEncoder(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
+        # GroupNorm, not BatchNorm: no running statistics to lag behind on small twin datasets.
         for c in config.channels:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(4, c), nn.ReLU(inplace=True)]
             c_in = c
         self.image = nn.Sequential(*layers, nn.AdaptiveAvgPool2d((1, 3)), nn.Flatten(),
                                    nn.Linear(c_in * 3, config.embed_dim))
