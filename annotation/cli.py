@@ -97,23 +97,23 @@ def _annotate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from annotation.evaluate import score_episode, summarize
-    from annotation.kinematics import EndEffectorFK, grippers
+    from annotation.kinematics import ee_paths, grippers
     from annotation.pipeline import annotate_states, video_sampler
     from annotation.plot import plot_episode
     from robot_agent.twin.recording import LeRobotDataset, write_subtask_labels
 
     ds = LeRobotDataset(args.data)
-    fk, backend, config, texts = EndEffectorFK(), _backend(args), _config(args), _texts()
+    backend, config, texts = _backend(args), _config(args), _texts()
     results, scores = {}, []
     for ep in tqdm(ds, total=len(ds), desc="annotating"):
-        ann = annotate_states(ep.state, video_sampler(ep, ds.cameras), backend, texts, fk, config)
+        ann = annotate_states(ep.state, video_sampler(ep, ds.cameras), backend, texts, config)
         results[ep.index] = ann.frame_labels
         truth = [_base(x) for x in ep.subtask()]
         if args.action == "eval":
             noisy = bool(np.any(ep.fault != ""))
             scores.append(score_episode(ep.index, ann, truth, noisy, args.tolerance))
         if args.plots:
-            plot_episode(args.plots / f"episode_{ep.index:04d}.png", fk(ep.state), grippers(ep.state), ann, truth,
+            plot_episode(args.plots / f"episode_{ep.index:04d}.png", ee_paths(ep.state), grippers(ep.state), ann, truth,
                          title=f"episode {ep.index}")
     if args.action == "run":
         cols = write_subtask_labels(args.data, "auto", results)

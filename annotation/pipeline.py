@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from annotation.keyframes import Candidate, KeyframeConfig, propose_keyframes
-from annotation.kinematics import EndEffectorFK, grippers
+from annotation.kinematics import ee_paths, grippers
 from annotation.retrieval import CAMERAS, RetrievalBackend
 from annotation.segments import Segment, merge_labels, to_frames
 
@@ -55,11 +55,11 @@ def sample_frames(starts: Sequence[int], n_frames: int, per_interval: int) -> li
 
 
 def annotate_states(states: np.ndarray, frames_at: FramesAt, backend: RetrievalBackend, texts: Sequence[str],
-                    fk: EndEffectorFK, config: PipelineConfig = PipelineConfig()) -> EpisodeAnnotation:
+                    config: PipelineConfig = PipelineConfig()) -> EpisodeAnnotation:
     """Annotate one episode from its (T, 14) joint states; ``frames_at(indices)`` returns the camera views
     ({camera: frame}) of those frame indices."""
     n = len(states)
-    candidates = propose_keyframes(fk(states), grippers(states), config.keyframes)
+    candidates = propose_keyframes(ee_paths(states), grippers(states), config.keyframes)
     starts = [c.frame for c in candidates if c.frame < n - 1] or [0]
     picks = sample_frames(starts, n, config.samples_per_interval)
     flat = [i for p in picks for i in p]

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from annotation.dual_encoder import DualEncoderConfig, DualEncoderRetrieval, train
-from annotation.kinematics import EndEffectorFK
 from annotation.pipeline import PipelineConfig, annotate_states, sample_frames
 from annotation.retrieval import CAMERAS, tile_views
 from robot_agent.twin import scene
@@ -69,7 +68,7 @@ def test_pipeline_merges_a_spurious_keyframe(retrieval):
     def frames_at(indices):
         return [_views(0 if i < 150 else 1, rng) for i in indices]
 
-    ann = annotate_states(states, frames_at, retrieval, TEXTS, EndEffectorFK(), PipelineConfig())
+    ann = annotate_states(states, frames_at, retrieval, TEXTS, PipelineConfig())
     assert len(ann.starts) > 2  # kinematics alone over-segments
     assert [s.label for s in ann.segments] == TEXTS
     assert abs(ann.segments[1].start - 150) <= 15
