@@ -123,17 +123,35 @@ def truth_from_proto(t: pb.PrivilegedTruth) -> PrivilegedTruth:
 
 def observation_to_proto(obs: RobotObservation, *, robot_id: str, seq: int, capture_time: float,
                          actions_buffered: int = 0, epoch_executing: int = 0,
-                         jpeg_quality: int | None = None) -> pb.Observation:
-    """Encode a robot observation for the wire."""
-    msg = pb.Observation(
-        robot_id=robot_id, seq=seq, capture_time=capture_time,
-        images=[image_to_proto(cam, frame, jpeg_quality=jpeg_quality) for cam, frame in obs.images.items()],
-        state=tensor_to_proto(np.asarray(obs.state, dtype=np.float32)),
-        actions_buffered=actions_buffered, epoch_executing=epoch_executing,
-    )
+                         jpeg_quality: int | None = None, out: pb.Observation | None = None) -> pb.Observation:
+    """Encode a robot observation for the wire.
+
+    ``out`` (e.g. ``request.observation`` of an enclosing message) is filled in place and returned: building the
+    frames inside their final message avoids copying ≈450 kB per nested-message assignment (≈0.6 ms each here).
+    """
+    msg = pb.Observation() if out is None else out
+    msg.Clear()
+    msg.robot_id, msg.seq, msg.capture_time = robot_id, seq, capture_time
+    msg.actions_buffered, msg.epoch_executing = actions_buffered, epoch_executing
+    for cam, frame in obs.images.items():
+        if jpeg_quality is None:
+            _raw_into(msg.images.add(), cam, frame)
+        else:
+            msg.images.append(image_to_proto(cam, frame, jpeg_quality=jpeg_quality))
+    msg.state.CopyFrom(tensor_to_proto(np.asarray(obs.state, dtype=np.float32)))
     if obs.privileged is not None:
         msg.privileged.CopyFrom(truth_to_proto(obs.privileged))
     return msg
+
+
+def _raw_into(img: pb.Image, camera: str, frame: np.ndarray) -> None:
+    """Fill ``img`` with a raw frame in place (same checks as ``image_to_proto``)."""
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise CodecError(f"camera {camera}: frame must be H x W x 3 uint8, got {frame.shape} {frame.dtype}")
+    img.camera = camera
+    h, w, c = frame.shape
+    img.raw.data = np.ascontiguousarray(frame).tobytes()
+    img.raw.height, img.raw.width, img.raw.channels = h, w, c
 
 
 def observation_from_proto(msg: pb.Observation, *, cameras: Iterable[str] | None = None,

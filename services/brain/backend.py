@@ -18,4 +18,7 @@ class BrainBackend(Backend):
 
     @abc.abstractmethod
     def plan(self, obs: RobotObservation, instruction: str, memory: str) -> str:
-        """The next subtask string (one of the task vocabulary, or its terminal string). ``memory`` "" is None."""
+        """The next subtask string (one of the task vocabulary, or its terminal string). ``memory`` "" is None.
+
+        Raise ``ValueError`` for an input this backend cannot serve (the client gets INVALID_ARGUMENT).
+        """

@@ -14,6 +14,7 @@ BACKENDS: dict[str, str] = {
 }
 
 DEFAULT_HORIZON = 50
+MAX_HORIZON = 1000  # 50 s of actions at 20 Hz; a larger request is malformed
 
 
 class CerebellumBackend(Backend):
@@ -21,4 +22,8 @@ class CerebellumBackend(Backend):
 
     @abc.abstractmethod
     def act(self, obs: RobotObservation, subtask: str, horizon: int) -> np.ndarray:
-        """An ``(horizon, action_dim)`` float32 chunk for ``subtask`` from observation ``obs``."""
+        """An ``(horizon, action_dim)`` float32 chunk for ``subtask`` from observation ``obs``.
+
+        ``subtask`` is a vocabulary subtask, or the task's instruction in the single-system baseline. Raise
+        ``ValueError`` for an input this backend cannot serve (the client gets INVALID_ARGUMENT with the text).
+        """

@@ -21,6 +21,8 @@ class Card:
     horizon: int = 0
     bins: int = 0
     reads_privileged: bool = False
+    task: str = "arrange_tableware"  # the vocabulary the server validates subtasks against
+    control_hz: float = 20.0
     extra: dict[str, str] = field(default_factory=dict)
 
 
@@ -46,9 +48,21 @@ class Backend(abc.ABC):
 
 
 def load_backend(registry: dict[str, str], name: str, options: dict[str, str] | None = None) -> Any:
-    """Instantiate backend ``name`` from a ``{name: "module:Class"}`` registry, importing only that module."""
-    if name not in registry:
-        raise ValueError(f"unknown backend {name!r}; available: {sorted(registry)}")
-    module_name, _, cls_name = registry[name].partition(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
+    """Instantiate backend ``name`` from a ``{name: "module:Class"}`` registry, importing only that module.
+
+    ``name`` may also be a ``"module:Class"`` path itself, so a backend outside the registry plugs in unchanged.
+    """
+    if name in registry:
+        target = registry[name]
+    elif ":" in name:
+        target = name
+    else:
+        raise ValueError(f"unknown backend {name!r}; available: {sorted(registry)} (or give module:Class)")
+    module_name, _, cls_name = target.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), cls_name)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"backend {name!r}: cannot import {target}: {e}") from e
+    if not (isinstance(cls, type) and issubclass(cls, Backend)):
+        raise ValueError(f"backend {name!r}: {target} is not a Backend subclass")
     return cls(options)

@@ -33,4 +33,7 @@ class CriticBackend(Backend):
 
     @abc.abstractmethod
     def evaluate(self, obs: RobotObservation, subtask: str) -> Verdict:
-        """The verdict for ``subtask`` on observation ``obs``."""
+        """The verdict for ``subtask`` on observation ``obs``.
+
+        Raise ``ValueError`` for an input this backend cannot serve (the client gets INVALID_ARGUMENT).
+        """

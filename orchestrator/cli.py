@@ -1,0 +1,107 @@
+"""``trisystem orchestrator``: the AgentLink gRPC server and the HTTP server (panel, REST, /metrics) in one loop.
+
+SIGTERM or SIGINT stops it gracefully: running tasks end as ``stopped`` (the robots hold), then the servers close.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+from pathlib import Path
+from types import FrameType
+
+import uvicorn
+
+from orchestrator.clients import Deadlines, Endpoints
+from orchestrator.http import create_app
+from orchestrator.scheduler import SchedulerConfig
+from orchestrator.service import Orchestrator, OrchestratorConfig
+from orchestrator.session import SessionConfig
+from trisystem.progress import N_STAG, TAU_SUCC
+
+log = logging.getLogger("trisystem.orchestrator")
+
+
+def register(parser: argparse.ArgumentParser, name: str) -> None:
+    """Arguments of ``trisystem orchestrator``."""
+    parser.add_argument("--host", default="127.0.0.1", help="address both servers bind (default loopback)")
+    parser.add_argument("--link-port", type=int, default=8701, help="AgentLink gRPC port")
+    parser.add_argument("--http-port", type=int, default=8700, help="panel, REST API and /metrics")
+    parser.add_argument("--brain", default="127.0.0.1:8711", help="Brain server address")
+    parser.add_argument("--cerebellum", default="127.0.0.1:8712", help="Cerebellum server address")
+    parser.add_argument("--critic", default="127.0.0.1:8713", help="Critic server address")
+    parser.add_argument("--tau-succ", type=float, default=TAU_SUCC, help="completion threshold on V_t")
+    parser.add_argument("--n-stag", type=int, default=N_STAG, help="stagnation limit, critic ticks")
+    parser.add_argument("--thresholds", type=Path, default=None,
+                        help='JSON {"tau_succ": {subtask: value}, "n_stag": {subtask: ticks}} (e.g. a calibration)')
+    parser.add_argument("--time-limit", type=float, default=SessionConfig.time_limit_s,
+                        help="default episode time limit, seconds")
+    parser.add_argument("--critic-hz", type=float, default=SessionConfig.critic_hz, help="critic loop's top rate")
+    parser.add_argument("--low-water", type=int, default=SessionConfig.low_water,
+                        help="request a chunk when the agent holds fewer actions")
+    parser.add_argument("--horizon", type=int, default=0, help="chunk length H (0: the Cerebellum's default)")
+    parser.add_argument("--plan-deadline", type=float, default=Deadlines.plan, help="Brain.Plan deadline, s")
+    parser.add_argument("--act-deadline", type=float, default=Deadlines.act, help="Cerebellum.Act deadline, s")
+    parser.add_argument("--evaluate-deadline", type=float, default=Deadlines.evaluate,
+                        help="Critic.Evaluate deadline, s")
+    parser.add_argument("--no-report", action="store_true",
+                        help="write only trace.jsonl and summary.json (no head video, no timeline PNG)")
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    parser.set_defaults(func=_main)
+
+
+def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
+    """The orchestrator's configuration from the command line; ``ValueError`` for bad values."""
+    tau_by: dict[str, float] = {}
+    n_by: dict[str, int] = {}
+    if args.thresholds is not None:
+        raw = json.loads(args.thresholds.read_text())
+        if not isinstance(raw, dict):
+            raise ValueError(f"{args.thresholds}: expected a JSON object")
+        tau_by = {str(k): float(v) for k, v in raw.get("tau_succ", {}).items()}
+        n_by = {str(k): int(v) for k, v in raw.get("n_stag", {}).items()}
+    return OrchestratorConfig(
+        endpoints=Endpoints(brain=args.brain, cerebellum=args.cerebellum, critic=args.critic),
+        deadlines=Deadlines(plan=args.plan_deadline, act=args.act_deadline, evaluate=args.evaluate_deadline),
+        scheduler=SchedulerConfig(tau_succ=args.tau_succ, n_stag=args.n_stag, tau_succ_by_subtask=tau_by,
+                                  n_stag_by_subtask=n_by),
+        session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
+                              horizon=args.horizon),
+        reports=not args.no_report,
+    )
+
+
+async def serve(config: OrchestratorConfig, host: str, link_port: int, http_port: int,
+                log_level: str = "info") -> None:
+    """Run both servers until SIGTERM / SIGINT, then stop gracefully."""
+    orch = Orchestrator(config)
+    bound = await orch.start(host, link_port)
+    server = uvicorn.Server(uvicorn.Config(create_app(orch), host=host, port=http_port, log_level=log_level,
+                                           lifespan="off"))
+    loop = asyncio.get_running_loop()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        # uvicorn handles the signal while it serves and re-raises it afterwards; either way: exit.
+        loop.call_soon_threadsafe(setattr, server, "should_exit", True)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    log.info("orchestrator: AgentLink on %s:%d, HTTP on %s:%d", host, bound, host, http_port)
+    try:
+        await server.serve()
+    finally:
+        await orch.shutdown()
+
+
+def _main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        config = config_from_args(args)
+    except (ValueError, OSError) as e:
+        log.error("bad configuration: %s", e)
+        return 2
+    asyncio.run(serve(config, args.host, args.link_port, args.http_port, args.log_level))
+    return 0

@@ -1,0 +1,51 @@
+"""The orchestrator's Prometheus metrics (DESIGN.md §7): one registry, names and base units as documented.
+
+Every series carries a ``robot`` label (one orchestrator may drive several robots). ``/metrics`` of the orchestrator's
+HTTP server exposes ``REGISTRY`` (see ``orchestrator.http``).
+"""
+
+from __future__ import annotations
+
+from prometheus_client import (
+    PLATFORM_COLLECTOR,
+    PROCESS_COLLECTOR,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+REGISTRY = CollectorRegistry(auto_describe=True)
+REGISTRY.register(PROCESS_COLLECTOR)
+REGISTRY.register(PLATFORM_COLLECTOR)
+
+# From 1 ms (a critic call on loopback) to 30 s (a real-weights VLM on CPU).
+RPC_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+# Around the 50 ms control period of a 20 Hz robot.
+PERIOD_BUCKETS = (0.04, 0.045, 0.048, 0.049, 0.0495, 0.05, 0.0505, 0.051, 0.052, 0.055, 0.06, 0.075, 0.1, 0.2)
+
+BRAIN_CALLS = Counter("trisystem_brain_calls", "Brain (System Two) queries, by why they were made",
+                      ["robot", "reason"], registry=REGISTRY)
+CRITIC_EVALUATIONS = Counter("trisystem_critic_evaluations", "Critic (System Three) verdicts received",
+                             ["robot"], registry=REGISTRY)
+PREEMPTIONS = Counter("trisystem_preemptions", "Algorithm 1 triggers that preempted execution, by trigger",
+                      ["robot", "reason"], registry=REGISTRY)
+CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped on arrival, by why",
+                           ["robot", "reason"], registry=REGISTRY)
+CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",
+                           ["robot"], registry=REGISTRY)
+CRITIC_VALUE = Gauge("trisystem_critic_value", "Latest Critic progress value V_t in [-1, 0]", ["robot"],
+                     registry=REGISTRY)
+ACTIONS_BUFFERED = Gauge("trisystem_actions_buffered", "Actions the agent reported still buffered", ["robot"],
+                         registry=REGISTRY)
+EPOCH = Gauge("trisystem_epoch", "Current plan epoch", ["robot"], registry=REGISTRY)
+RPC_SECONDS = Histogram("trisystem_rpc_seconds", "Client-side RPC latency to the model servers (monotonic clock)",
+                        ["robot", "service", "method"], buckets=RPC_BUCKETS, registry=REGISTRY)
+CONTROL_PERIOD_SECONDS = Histogram("trisystem_control_period_seconds", "Control periods the agent reported",
+                                   ["robot"], buckets=PERIOD_BUCKETS, registry=REGISTRY)
+
+
+def exposition() -> bytes:
+    """The registry in Prometheus text format."""
+    return generate_latest(REGISTRY)

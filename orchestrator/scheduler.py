@@ -1,0 +1,194 @@
+"""Algorithm 1 of the paper, "Critic-Guided Dynamic Scheduling", as one pure module (no I/O, threads or clocks).
+
+Read it beside the paper's Algorithm 1 (and §3.4, "Dynamic Preemption Logic"); comments ``l.N`` name its lines:
+
+    l.1   Init A <- {}, t_stag <- 0, V_max <- -inf, g_t <- Brain(O_0, l)            -> ``start()`` / ``on_brain_answer``
+    l.4   V_t, y_t <- C(O_t, g_t)                       (System 3, async)            -> the caller's critic loop
+    l.5   t_stag <- (V_t > V_max) ? 0 : t_stag + 1                                   -> ``on_verdict``
+    l.6   V_max <- max(V_max, V_t)
+    l.7   m <- None
+    l.8   if y_t == <aci>:        m <- "accident happened"
+    l.10  elif V_t > tau_succ:    m <- g_t + " completed"
+    l.12  elif t_stag >= N_stag:  Reset Robot State; m <- "stagnation timeout"
+    l.16  if m != None: A <- {}, V_max <- -inf, t_stag <- 0                          -> the returned ``Decision``
+    l.18                g_t <- Brain(O_t, l, m)         (System 2 sync)              -> caller, then ``on_brain_answer``
+    l.20  if A is empty: A <- Cerebellum(O_t, s_t, g_t) (System 1 sync)              -> ``chunk_query()`` / ``subtask``
+
+The scheduler decides; the caller (``orchestrator.session``) does what a ``Decision`` says: flush the buffer A (an epoch
+bump), reset the robot, query the Brain with m. One ``on_verdict`` call is one critic tick, so N_stag counts ticks.
+
+Modes (the paper's Table 1 rows, one runtime):
+
+- ``tri``: the paper's system, as above.
+- ``dual``: the Brain is re-queried for every action chunk from the instruction alone: no Critic, no memory m.
+- ``single``: no Brain and no Critic; the global instruction l goes straight to the Cerebellum as its subtask.
+
+The memory strings come from the task vocabulary (``trisystem.vocabulary``); nothing here hard-codes them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Literal
+
+from services.critic.backend import Verdict
+from trisystem.progress import N_STAG, TAU_SUCC
+from trisystem.vocabulary import Vocabulary
+
+Trigger = Literal["anomaly", "completed", "stagnation"]
+BrainReason = Literal["start", "completed", "anomaly", "stagnation", "chunk"]
+
+
+class Mode(StrEnum):
+    """Which of the paper's systems runs: the Tri-System, or one of its two baselines."""
+
+    TRI = "tri"
+    DUAL = "dual"
+    SINGLE = "single"
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    """Thresholds of Algorithm 1. Per-subtask values (e.g. from a Critic calibration) override the defaults."""
+
+    tau_succ: float = TAU_SUCC
+    n_stag: int = N_STAG
+    tau_succ_by_subtask: Mapping[str, float] = field(default_factory=dict)
+    n_stag_by_subtask: Mapping[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, tau in {"default": self.tau_succ, **self.tau_succ_by_subtask}.items():
+            if not -1.0 <= tau <= 0.0:
+                raise ValueError(f"tau_succ for {name}: {tau} is outside the Critic's value range [-1, 0]")
+        for name, n in {"default": self.n_stag, **self.n_stag_by_subtask}.items():
+            if int(n) != n or n < 1:
+                raise ValueError(f"n_stag for {name}: {n} must be a whole number of critic ticks >= 1")
+
+    def tau_for(self, subtask: str) -> float:
+        """tau_succ of ``subtask``."""
+        return self.tau_succ_by_subtask.get(subtask, self.tau_succ)
+
+    def n_stag_for(self, subtask: str) -> int:
+        """N_stag of ``subtask``."""
+        return int(self.n_stag_by_subtask.get(subtask, self.n_stag))
+
+
+@dataclass(frozen=True)
+class BrainQuery:
+    """Ask the Brain for g_t with memory m ("" is None), for the counted ``reason``."""
+
+    reason: BrainReason
+    memory: str
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What one critic tick asks for. ``trigger`` None: keep executing. Otherwise flush A, reset the robot if
+    ``reset_robot``, and query the Brain with ``memory``."""
+
+    trigger: Trigger | None = None
+    memory: str | None = None
+    reset_robot: bool = False
+
+    @property
+    def brain_query(self) -> BrainQuery | None:
+        """The Brain call this decision asks for (l.18), if any."""
+        if self.trigger is None or self.memory is None:
+            return None
+        return BrainQuery(reason=self.trigger, memory=self.memory)
+
+
+CONTINUE = Decision()
+
+
+class Scheduler:
+    """The state of Algorithm 1 for one episode: g_t, V_max, t_stag."""
+
+    def __init__(self, vocab: Vocabulary, mode: Mode = Mode.TRI, config: SchedulerConfig | None = None,
+                 instruction: str | None = None) -> None:
+        self.vocab = vocab
+        self.mode = Mode(mode)
+        self.config = config or SchedulerConfig()
+        self.instruction = vocab.instruction if instruction is None else instruction  # l
+        if not self.instruction.strip():
+            raise ValueError("the instruction is empty")
+        self.subtask: str | None = None  # g_t; None until the Brain has answered
+        self.v_max = -math.inf
+        self.t_stag = 0
+        self.ticks = 0
+        self.no_verdicts = 0  # "no_verdict" answers are counted, never acted on
+        self.triggers: dict[str, int] = {}
+        if self.mode is Mode.SINGLE:
+            self.subtask = self.instruction  # single-system: l straight to the Cerebellum
+
+    @property
+    def uses_critic(self) -> bool:
+        """Only the Tri-System runs the Critic."""
+        return self.mode is Mode.TRI
+
+    @property
+    def terminal(self) -> bool:
+        """The Brain answered the vocabulary's terminal subtask: the episode is over."""
+        return self.subtask == self.vocab.terminal
+
+    def start(self) -> BrainQuery | None:
+        """l.1: init the tracking state; the first Brain query (tri), or None (dual plans per chunk, single never)."""
+        self._reset_tracking()
+        if self.mode is Mode.TRI:
+            return BrainQuery(reason="start", memory="")
+        return None
+
+    def chunk_query(self) -> BrainQuery | None:
+        """l.20, before A <- Cerebellum(...): dual re-queries the Brain for every chunk, without memory."""
+        if self.mode is Mode.DUAL:
+            return BrainQuery(reason="chunk", memory="")
+        return None
+
+    def on_brain_answer(self, subtask: str) -> None:
+        """l.1 / l.18: g_t <- the Brain's answer; a string outside the vocabulary raises ``ValueError``."""
+        if self.mode is Mode.SINGLE:
+            raise ValueError("the single-system mode has no Brain")
+        if subtask != self.vocab.terminal:
+            try:
+                self.vocab.get(subtask)
+            except KeyError as e:
+                raise ValueError(f"the Brain answered {subtask!r}, which is not in the {self.vocab.task} "
+                                 "vocabulary") from e
+        self.subtask = subtask
+
+    def on_verdict(self, verdict: Verdict) -> Decision:
+        """One critic tick (l.5-l.17) for the verdict y_t / V_t on the active subtask g_t."""
+        if not self.uses_critic:
+            raise ValueError(f"the {self.mode} mode runs no Critic")
+        if self.subtask is None:
+            raise ValueError("no active subtask: the Brain has not answered yet")
+        if verdict.kind == "no_verdict":
+            self.no_verdicts += 1
+            return CONTINUE
+        self.ticks += 1
+        g = self.subtask
+        if verdict.kind == "anomaly":  # y_t == <aci>: no V_t this tick, so l.5-l.6 do not apply
+            return self._preempt("anomaly", self.vocab.memory_accident)  # l.8-l.9
+        if verdict.kind != "progress" or verdict.value is None:
+            raise ValueError(f"verdict kind {verdict.kind!r} with value {verdict.value!r} is not a progress value")
+        v_t = float(verdict.value)
+        self.t_stag = 0 if v_t > self.v_max else self.t_stag + 1  # l.5
+        self.v_max = max(self.v_max, v_t)  # l.6
+        if v_t > self.config.tau_for(g):  # l.10
+            return self._preempt("completed", self.vocab.completed(g))  # l.11
+        if self.t_stag >= self.config.n_stag_for(g):  # l.12
+            return self._preempt("stagnation", self.vocab.memory_stagnation, reset_robot=True)  # l.13
+        return CONTINUE
+
+    def _preempt(self, trigger: Trigger, memory: str, reset_robot: bool = False) -> Decision:
+        """l.16-l.17: a trigger fired: A <- {}, V_max <- -inf, t_stag <- 0; the caller queries the Brain (l.18)."""
+        self._reset_tracking()
+        self.triggers[trigger] = self.triggers.get(trigger, 0) + 1
+        return Decision(trigger=trigger, memory=memory, reset_robot=reset_robot)
+
+    def _reset_tracking(self) -> None:
+        self.v_max = -math.inf
+        self.t_stag = 0

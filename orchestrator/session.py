@@ -1,0 +1,547 @@
+"""One episode on one connected robot: Algorithm 1 (``orchestrator.scheduler``) driven by real RPCs.
+
+The episode, step by step:
+
+1. ``StartEpisode`` to the agent; wait for its ``EPISODE_STARTED`` report and a fresh observation.
+2. ``tri``: query the Brain (reason ``start``) for g_0. ``dual`` / ``single`` skip this (see the scheduler).
+3. Concurrently, until the episode ends:
+   - the **critic loop** (``tri`` only) evaluates the *latest* observation (at most ``critic_hz``) and feeds each
+     verdict to the scheduler. A verdict computed for an older epoch or another subtask is dropped. A trigger
+     bumps the epoch and sends ``Flush{epoch}`` (A <- {}), ``ResetRobot`` on stagnation (waiting for
+     ``RESET_DONE``), then queries the Brain with the memory m. The critic never blocks the control path: the
+     agent executes from its buffer at 20 Hz whatever the critic does.
+   - the **chunk loop** requests a chunk from the Cerebellum when the agent reports fewer than ``low_water``
+     buffered actions (one request in flight at most; ``dual`` queries the Brain before every chunk). A chunk
+     that comes back for an older epoch is discarded (``trisystem_chunks_discarded_total{reason="stale_epoch"}``).
+4. The episode ends when the Brain answers the vocabulary's terminal subtask (``succeeded``), on the time limit
+   (``timeout``), on stop (``stopped``), when the robot disconnects or a request is rejected as invalid (``failed``).
+
+A model server that is down or too slow does not end the episode: the robot holds (epoch bump + ``Flush``, no
+new chunks), the task is ``degraded`` with the reason, and the call is retried with exponential backoff until the
+server answers again (then ``running`` again), the time limit, or stop. Running out of time while degraded ends
+the episode as ``degraded``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from orchestrator import metrics
+from orchestrator.clients import ModelCallError, ModelClients
+from orchestrator.events import EventHub
+from orchestrator.link import RobotLink
+from orchestrator.recorder import RunRecorder
+from orchestrator.scheduler import BrainQuery, Decision, Scheduler
+from orchestrator.tasks import TaskState, TaskStatus
+from services.critic.backend import Verdict
+from trisystem import codec
+from trisystem.v1 import agent_pb2, common_pb2, critic_pb2
+
+HEAD_CAMERA = "cam_high"
+_VERDICT_KINDS = {critic_pb2.Verdict.PROGRESS: "progress", critic_pb2.Verdict.ANOMALY: "anomaly",
+                  critic_pb2.Verdict.NO_VERDICT: "no_verdict"}
+# Events that go to ``TaskStatus.events`` (the high-rate verdicts and chunks go only to the trace and subscribers).
+# Reports answered by their own trace records, or too frequent for the trace.
+_QUIET_REPORTS = frozenset({agent_pb2.AgentReport.EPISODE_STARTED, agent_pb2.AgentReport.RESET_DONE,
+                            agent_pb2.AgentReport.CONTROL_STATS})
+_STATUS_EVENTS = frozenset({"episode_start", "episode_end", "brain", "trigger", "flush", "reset", "reset_done",
+                            "hold", "resume", "rpc_error", "report", "task"})
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Timing of an episode. Seconds unless named otherwise."""
+
+    time_limit_s: float = 300.0
+    low_water: int = 10  # request a chunk when the agent holds fewer actions than this
+    horizon: int = 0  # chunk length H asked of the Cerebellum; 0 is the server's default
+    critic_hz: float = 20.0  # the critic loop's top rate (it runs slower when the Critic is slower)
+    start_timeout_s: float = 60.0  # StartEpisode -> EPISODE_STARTED
+    reset_timeout_s: float = 30.0  # ResetRobot -> RESET_DONE
+    backoff_initial_s: float = 0.2
+    backoff_max_s: float = 2.0
+    events_kept: int = 200  # recent events in TaskStatus.events
+    record_every: int = 1  # keep every n-th head frame for the video
+
+    def __post_init__(self) -> None:
+        for name in ("time_limit_s", "critic_hz", "start_timeout_s", "reset_timeout_s", "backoff_initial_s",
+                     "backoff_max_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.low_water < 1 or self.horizon < 0 or self.events_kept < 1 or self.record_every < 1:
+            raise ValueError("low_water, events_kept and record_every must be >= 1 and horizon >= 0")
+
+
+class _EpisodeOver(Exception):
+    def __init__(self, state: TaskState, reason: str) -> None:
+        super().__init__(reason)
+        self.state = state
+        self.reason = reason
+
+
+def verdict_from_proto(msg: critic_pb2.Verdict) -> Verdict:
+    """The Critic's wire verdict as the scheduler's ``Verdict``; ``ValueError`` for an unset kind."""
+    kind = _VERDICT_KINDS.get(msg.kind)
+    if kind is None:
+        raise ValueError(f"verdict kind {msg.kind} is not progress, anomaly or no_verdict")
+    if kind == "progress":
+        if not (math.isfinite(msg.value) and -1.0 <= msg.value <= 0.0):
+            raise ValueError(f"progress value {msg.value} outside [-1, 0]")
+        return Verdict(kind="progress", text=msg.text, value=msg.value, bin=msg.bin)
+    return Verdict(kind=kind, text=msg.text)  # type: ignore[arg-type]
+
+
+class Session:
+    """Runs one task (one episode) on one robot. Create, then ``await run()``; ``stop()`` ends it early."""
+
+    def __init__(self, status: TaskStatus, link: RobotLink, clients: ModelClients, scheduler: Scheduler,
+                 recorder: RunRecorder, config: SessionConfig, hub: EventHub | None = None) -> None:
+        self.status = status
+        self.link = link
+        self.clients = clients
+        self.scheduler = scheduler
+        self.recorder = recorder
+        self.config = config
+        self.hub = hub
+        self.robot = link.id
+        self.epoch = link.epoch  # continues above every epoch this robot has seen (its floor never goes down)
+        self._t0 = time.monotonic()
+        self._changed = asyncio.Event()
+        self._planning = False  # a Brain query is under way: no chunk requests, no critic ticks
+        self._failing: dict[str, str] = {}  # service -> why; non-empty means the robot holds
+        self._obs_count = 0  # observations received in this episode
+        self._resume_at = 0  # ignore low-buffer reports before this many observations (a chunk was just sent)
+        self._flushed = False  # a flush went down since the last chunk: the agent's buffer is empty, whatever it said
+        self._report_waiters: dict[int, list[asyncio.Future[agent_pb2.AgentReport]]] = collections.defaultdict(list)
+        self._events: collections.deque[dict[str, Any]] = collections.deque(maxlen=config.events_kept)
+        self._stop_reason: str | None = None
+        self._body: asyncio.Task[None] | None = None
+        self.subtasks: list[str] = []
+        self.chunks_sent = 0
+        self.actions_sent = 0
+        self.chunks_discarded: dict[str, int] = {}
+        self.critic_evaluations = 0
+        self.verdicts_dropped = 0
+        self.degraded: list[dict[str, Any]] = []
+
+    # ----------------------------------------------------------------------------------------------- lifecycle
+    async def run(self) -> TaskStatus:
+        """Run the episode to its end and return the final status (never raises for episode failures)."""
+        self.link.on_observation = self._on_observation
+        self.link.on_report = self._on_report
+        self.status.started_at = time.time()
+        self._t0 = time.monotonic()
+        self._set_state("running")
+        self._event("episode_start", instruction=self.scheduler.instruction, mode=str(self.scheduler.mode),
+                    scenario=self.status.scenario, seed=self.status.seed, wall=self.status.started_at,
+                    scheduler={"tau_succ": self.scheduler.config.tau_succ, "n_stag": self.scheduler.config.n_stag},
+                    session=asdict(self.config))
+        if self._stop_reason is not None:  # stopped before it began
+            await self._finish("stopped", self._stop_reason)
+            return self.status
+        self._body = asyncio.create_task(self._episode())
+        state: TaskState
+        try:
+            await self._body
+            state, reason = "failed", "the episode ended without an outcome"
+        except _EpisodeOver as e:
+            state, reason = e.state, e.reason
+        except asyncio.CancelledError:
+            state, reason = "stopped", self._stop_reason or "orchestrator shut down"
+            if self._stop_reason is None:
+                await self._finish(state, reason)
+                raise
+        except ModelCallError as e:
+            state, reason = "failed", str(e)
+        except Exception as e:  # a bug must end this episode, not the orchestrator
+            state, reason = "failed", f"{type(e).__name__}: {e}"
+        await self._finish(state, reason)
+        return self.status
+
+    def stop(self, reason: str = "stopped by the operator") -> None:
+        """End the episode now (or before it begins); the robot holds."""
+        if self._body is None:
+            self._stop_reason = reason
+        elif not self._body.done():
+            self._stop_reason = reason
+            self._body.cancel()
+
+    async def _finish(self, state: TaskState, reason: str) -> None:
+        """Hold the robot, write summary.json (and the report), then publish the final state."""
+        if state == "timeout" and self._failing:
+            state = "degraded"
+            reason = f"time limit while degraded: {'; '.join(self._failing.values())}"
+        self._bump_epoch("episode end")
+        self.link.send(agent_pb2.AgentDown(stop=agent_pb2.Stop(reason=reason)))
+        self.link.on_observation = None
+        self.link.on_report = None
+        latest = self.link.latest
+        if latest is not None and latest.HasField("privileged"):
+            self.status.twin_success = bool(latest.privileged.task_success)
+        self.status.ended_at = time.time()
+        self.status.reason = reason
+        self._event("episode_end", outcome=state, reason=reason, twin_success=self.status.twin_success)
+        summary = self.summary()
+        summary["outcome"] = state
+        await asyncio.to_thread(self.recorder.finish, summary)  # the video encoder and the timeline take a while
+        self._set_state(state)
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``summary.json``."""
+        latest = self.link.latest
+        sim_time = float(latest.privileged.sim_time) if latest is not None and latest.HasField("privileged") else None
+        hz = float(self.link.hello.control_hz) or None
+        return {
+            "task": self.status.id, "robot": self.robot, "instruction": self.status.instruction,
+            "mode": str(self.status.mode), "scenario": self.status.scenario, "seed": self.status.seed,
+            "outcome": self.status.state, "reason": self.status.reason, "twin_success": self.status.twin_success,
+            "subtasks": list(self.subtasks),
+            "brain_calls": dict(self.status.brain_calls), "preemptions": dict(self.status.preemptions),
+            "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
+            "no_verdicts": self.scheduler.no_verdicts,
+            "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
+            "chunks_discarded": dict(self.chunks_discarded), "final_epoch": self.epoch,
+            "degraded": list(self.degraded),
+            "started_at": self.status.started_at, "ended_at": self.status.ended_at,
+            "duration_s": (self.status.ended_at or time.time()) - (self.status.started_at or time.time()),
+            "sim_time_s": sim_time, "steps": round(sim_time * hz) if sim_time is not None and hz else None,
+        }
+
+    # ----------------------------------------------------------------------------------------------- the episode
+    async def _episode(self) -> None:
+        try:
+            async with asyncio.timeout(self.config.time_limit_s):
+                await self._steps()
+        except TimeoutError:
+            raise _EpisodeOver("timeout", f"time limit of {self.config.time_limit_s:g} s") from None
+
+    async def _steps(self) -> None:
+        await self._start_agent()
+        query = self.scheduler.start()  # l.1
+        if query is not None:
+            await self._query_brain(query)
+        loops = [asyncio.create_task(self._chunk_loop()), asyncio.create_task(self._watch_link())]
+        if self.scheduler.uses_critic:
+            loops.append(asyncio.create_task(self._critic_loop()))
+        try:
+            done, _ = await asyncio.wait(loops, return_when=asyncio.FIRST_EXCEPTION)
+            for task in done:
+                task.result()  # re-raises _EpisodeOver, or the error that ended a loop
+        finally:
+            for task in loops:
+                task.cancel()
+            await asyncio.gather(*loops, return_exceptions=True)
+
+    async def _start_agent(self) -> None:
+        report = await self._command(
+            agent_pb2.AgentDown(start=agent_pb2.StartEpisode(scenario=self.status.scenario, seed=self.status.seed)),
+            agent_pb2.AgentReport.EPISODE_STARTED, self.config.start_timeout_s)
+        if report is None:
+            raise _EpisodeOver("failed", f"the agent did not report EPISODE_STARTED within "
+                                         f"{self.config.start_timeout_s:g} s")
+        if report.kind == agent_pb2.AgentReport.COMMAND_FAILED:
+            raise _EpisodeOver("failed", f"the agent could not start the episode: {report.detail}")
+        self._resume_at = self._obs_count + 1
+        await self._until(lambda: self._obs_count >= self._resume_at)  # the Brain must see the new scene
+        self.epoch = max(self.epoch, self.link.epoch)
+        self._bump_epoch("episode start")  # this episode's first epoch, above the agent's floor
+
+    async def _command(self, message: agent_pb2.AgentDown, done: int,
+                       timeout: float) -> agent_pb2.AgentReport | None:
+        """Send a command and wait for its ``done`` report or COMMAND_FAILED; None on timeout."""
+        kinds = (done, agent_pb2.AgentReport.COMMAND_FAILED)
+        waiters = [self._expect_report(kind) for kind in kinds]
+        self.link.send(message)
+        try:
+            finished, _ = await asyncio.wait(waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for kind, fut in zip(kinds, waiters, strict=True):
+                fut.cancel()
+                with contextlib.suppress(ValueError):
+                    self._report_waiters[kind].remove(fut)
+        return next(iter(finished)).result() if finished else None
+
+    async def _watch_link(self) -> None:
+        await self.link.closed.wait()
+        raise _EpisodeOver("failed", "the robot disconnected")
+
+    # ----------------------------------------------------------------------------------------------- System Three
+    async def _critic_loop(self) -> None:
+        """l.3-l.4 and the preemption: the Critic on the latest observation, asynchronously to the control path."""
+        period = 1.0 / self.config.critic_hz
+        last_seen = 0
+        backoff = self.config.backoff_initial_s
+
+        def ready() -> bool:  # a new observation, no replan under way, no other server failing
+            return (not self._planning and not (self._failing.keys() - {"critic"})
+                    and self._obs_count > last_seen)
+
+        while True:
+            await self._until(ready)
+            started = time.monotonic()
+            obs = self.link.latest
+            subtask = self.scheduler.subtask
+            assert obs is not None and subtask is not None
+            epoch = self.epoch
+            seen = self._obs_count
+            try:
+                timed = await self.clients.evaluate(obs, subtask, robot=self.robot)
+            except ModelCallError as e:
+                self._rpc_error(e)
+                if not e.retryable:
+                    raise
+                self._hold("critic", str(e))
+                await asyncio.sleep(backoff)
+                backoff = min(2 * backoff, self.config.backoff_max_s)
+                continue
+            backoff = self.config.backoff_initial_s
+            self._recovered("critic")
+            last_seen = seen
+            try:
+                verdict = verdict_from_proto(timed.response.verdict)
+            except ValueError as e:  # a broken answer is reported and ignored, never guessed
+                self._event("rpc_error", service="critic", method="Evaluate", code="BAD_VERDICT", detail=str(e),
+                            latency=timed.seconds)
+                continue
+            self.critic_evaluations += 1
+            metrics.CRITIC_EVALUATIONS.labels(robot=self.robot).inc()
+            stale = epoch != self.epoch or subtask != self.scheduler.subtask or self._planning
+            self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
+                        epoch=epoch, subtask=subtask, seq=obs.seq, latency=timed.seconds, dropped=stale)
+            if stale:  # computed for a plan that no longer runs (DESIGN §2)
+                self.verdicts_dropped += 1
+                continue
+            if verdict.value is not None:
+                self.status.critic_value = verdict.value
+                metrics.CRITIC_VALUE.labels(robot=self.robot).set(verdict.value)
+            decision = self.scheduler.on_verdict(verdict)
+            if decision.trigger is not None:
+                await self._preempt(decision)
+            await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+
+    async def _preempt(self, decision: Decision) -> None:
+        """l.16-l.18: flush A (epoch bump), reset the robot on stagnation, query the Brain with m."""
+        assert decision.trigger is not None and decision.brain_query is not None
+        self._planning = True
+        try:
+            self.status.preemptions[decision.trigger] = self.status.preemptions.get(decision.trigger, 0) + 1
+            metrics.PREEMPTIONS.labels(robot=self.robot, reason=decision.trigger).inc()
+            self._event("trigger", trigger=decision.trigger, memory=decision.memory, reset=decision.reset_robot,
+                        subtask=self.scheduler.subtask, epoch=self.epoch)
+            self._bump_epoch(f"preemption: {decision.trigger}")
+            if decision.reset_robot:
+                await self._reset_robot()
+            await self._query_brain(decision.brain_query)
+        finally:
+            self._planning = False
+            self._notify()
+
+    async def _reset_robot(self) -> None:
+        self._event("reset", epoch=self.epoch)
+        report = await self._command(agent_pb2.AgentDown(reset=agent_pb2.ResetRobot(epoch=self.epoch)),
+                                     agent_pb2.AgentReport.RESET_DONE, self.config.reset_timeout_s)
+        if report is None:
+            self._event("reset_done", epoch=self.epoch, ok=False, detail="no RESET_DONE before the timeout")
+        else:
+            self._event("reset_done", epoch=self.epoch, ok=report.kind == agent_pb2.AgentReport.RESET_DONE,
+                        detail=report.detail)
+        after = self._obs_count
+        await self._until(lambda: self._obs_count > after)  # the Brain sees the robot after the reset
+
+    # ----------------------------------------------------------------------------------------------- System Two
+    async def _query_brain(self, query: BrainQuery) -> None:
+        """g_t <- Brain(O_t, l, m), retried with backoff while the Brain is down; ends the episode on the terminal
+        subtask."""
+        backoff = self.config.backoff_initial_s
+        while True:
+            obs = self.link.latest
+            assert obs is not None
+            try:
+                timed = await self.clients.plan(obs, self.scheduler.instruction, query.memory, robot=self.robot)
+            except ModelCallError as e:
+                self._rpc_error(e)
+                if not e.retryable:
+                    raise
+                self._hold("brain", str(e))
+                await asyncio.sleep(backoff)
+                backoff = min(2 * backoff, self.config.backoff_max_s)
+                continue
+            break
+        self._recovered("brain")
+        answer = timed.response.subtask
+        self.status.brain_calls[query.reason] = self.status.brain_calls.get(query.reason, 0) + 1
+        metrics.BRAIN_CALLS.labels(robot=self.robot, reason=query.reason).inc()
+        self._event("brain", reason=query.reason, memory=query.memory, subtask=answer, seq=obs.seq,
+                    latency=timed.seconds, model_seconds=timed.response.model_seconds)
+        try:
+            self.scheduler.on_brain_answer(answer)
+        except ValueError as e:
+            raise _EpisodeOver("failed", str(e)) from e
+        if not self.subtasks or self.subtasks[-1] != answer:
+            self.subtasks.append(answer)
+        self.status.current_subtask = answer
+        self._notify()
+        if self.scheduler.terminal:
+            raise _EpisodeOver("succeeded", f"the Brain answered {answer!r}")
+
+    # ----------------------------------------------------------------------------------------------- System One
+    def _chunk_wanted(self) -> bool:
+        obs = self.link.latest
+        return (obs is not None and not self._planning and not (self._failing.keys() - {"cerebellum"})
+                and (self._flushed or (self._obs_count >= self._resume_at
+                                       and obs.actions_buffered < self.config.low_water)))
+
+    async def _chunk_loop(self) -> None:
+        """l.20-l.21: A <- Cerebellum(O_t, s_t, g_t) whenever the agent's buffer runs low; one request in flight."""
+        backoff = self.config.backoff_initial_s
+        plan = True  # dual: a fresh subtask per chunk, not per retry of a failed Act
+        while True:
+            await self._until(self._chunk_wanted)
+            query = self.scheduler.chunk_query() if plan else None
+            if query is not None:  # dual: a fresh subtask for every chunk
+                self._planning = True
+                try:
+                    await self._query_brain(query)
+                finally:
+                    self._planning = False
+            obs = self.link.latest
+            subtask = self.scheduler.subtask
+            assert obs is not None and subtask is not None
+            epoch = self.epoch
+            try:
+                timed = await self.clients.act(obs, subtask, epoch, robot=self.robot, horizon=self.config.horizon)
+            except ModelCallError as e:
+                self._rpc_error(e)
+                if not e.retryable:
+                    raise
+                self._hold("cerebellum", str(e))
+                plan = False
+                await asyncio.sleep(backoff)
+                backoff = min(2 * backoff, self.config.backoff_max_s)
+                continue
+            plan = True
+            backoff = self.config.backoff_initial_s
+            self._recovered("cerebellum")
+            self._deliver_chunk(timed.response, subtask, obs.seq, timed.seconds)
+
+    def _deliver_chunk(self, chunk: common_pb2.ActionChunk, subtask: str, seq: int, latency: float) -> None:
+        reason = None
+        if chunk.epoch < self.epoch:
+            reason = "stale_epoch"  # a replan happened while it was computed (DESIGN §2)
+        elif chunk.epoch != self.epoch:
+            reason = "wrong_epoch"
+        else:
+            try:
+                n = codec.chunk_from_proto(chunk, action_dim=int(self.link.hello.action_dim) or 14).shape[0]
+            except codec.CodecError as e:
+                reason = "invalid"
+                self._event("rpc_error", service="cerebellum", method="Act", code="BAD_CHUNK", detail=str(e),
+                            latency=latency)
+            else:
+                if n == 0:
+                    reason = "invalid"
+        if reason is not None:
+            self.chunks_discarded[reason] = self.chunks_discarded.get(reason, 0) + 1
+            metrics.CHUNKS_DISCARDED.labels(robot=self.robot, reason=reason).inc()
+            self._event("chunk", epoch=chunk.epoch, subtask=subtask, seq=seq, latency=latency, executed=False,
+                        reason=reason)
+            return
+        chunk.subtask = subtask
+        self.link.send(agent_pb2.AgentDown(chunk=chunk))
+        self.chunks_sent += 1
+        self.actions_sent += n
+        self._flushed = False
+        # Observations captured before the chunk reached the agent still report a low buffer: skip them.
+        self._resume_at = self._obs_count + 2
+        self._event("chunk", epoch=chunk.epoch, subtask=subtask, seq=seq, latency=latency, executed=True,
+                    actions=n, model_seconds=chunk.model_seconds)
+
+    # ----------------------------------------------------------------------------------------------- plumbing
+    def _bump_epoch(self, why: str) -> None:
+        """A <- {}: a new epoch; the agent drops every buffered action of an older one."""
+        self.epoch += 1
+        self.status.epoch = self.epoch
+        metrics.EPOCH.labels(robot=self.robot).set(self.epoch)
+        self.link.send(agent_pb2.AgentDown(flush=agent_pb2.Flush(epoch=self.epoch)))
+        self._flushed = True
+        self._event("flush", epoch=self.epoch, why=why)
+
+    def _hold(self, service: str, reason: str) -> None:
+        """A model server failed: the robot holds until it answers again."""
+        if service in self._failing:
+            return
+        self._failing[service] = f"{service}: {reason}"
+        self.degraded.append({"service": service, "reason": reason, "t": self._t()})
+        self._bump_epoch(f"hold: {service} failed")
+        self.status.reason = "; ".join(self._failing.values())
+        self._event("hold", service=service, reason=reason)
+        self._set_state("degraded")
+
+    def _recovered(self, service: str) -> None:
+        if self._failing.pop(service, None) is None:
+            return
+        self._event("resume", service=service)
+        self.status.reason = "; ".join(self._failing.values())
+        if not self._failing:
+            self._set_state("running")
+        self._notify()
+
+    def _rpc_error(self, e: ModelCallError) -> None:
+        self._event("rpc_error", service=e.service, method=e.method, code=e.code.name, detail=e.detail,
+                    latency=e.seconds)
+
+    def _on_observation(self, obs: common_pb2.Observation) -> None:
+        self._obs_count += 1
+        if self._obs_count % self.config.record_every == 0:
+            for img in obs.images:
+                if img.camera == HEAD_CAMERA:
+                    with contextlib.suppress(codec.CodecError):  # a bad frame costs the video one frame
+                        self.recorder.frame(self._t(), codec.image_from_proto(img))
+        self._notify()
+
+    def _on_report(self, report: agent_pb2.AgentReport) -> None:
+        for fut in self._report_waiters.pop(report.kind, []):
+            if not fut.done():
+                fut.set_result(report)
+        if report.kind not in _QUIET_REPORTS:
+            self._event("report", kind=agent_pb2.AgentReport.Kind.Name(report.kind), detail=report.detail,
+                        epoch=report.epoch)
+        self._notify()
+
+    def _expect_report(self, kind: int) -> asyncio.Future[agent_pb2.AgentReport]:
+        fut: asyncio.Future[agent_pb2.AgentReport] = asyncio.get_running_loop().create_future()
+        self._report_waiters[kind].append(fut)
+        return fut
+
+    def _notify(self) -> None:
+        """Wake everything waiting in ``_until``."""
+        self._changed.set()
+        self._changed = asyncio.Event()
+
+    async def _until(self, predicate: Callable[[], bool]) -> None:
+        while not predicate():
+            await self._changed.wait()
+
+    def _t(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _set_state(self, state: TaskState) -> None:
+        if self.status.state != state:
+            self.status.state = state
+            self._event("task", state=state, reason=self.status.reason)
+
+    def _event(self, event_type: str, /, **fields: Any) -> None:
+        record = {"type": event_type, "t": round(self._t(), 4), **fields}
+        self.recorder.record(record)
+        if event_type in _STATUS_EVENTS:
+            self._events.append(record)
+            self.status.events = list(self._events)
+        if self.hub is not None:
+            self.hub.publish({**record, "task": self.status.id, "robot": self.robot})

@@ -1,0 +1,46 @@
+"""The oracle Brain: names the next subtask from the twin's privileged truth (an upper bound, not a model).
+
+It applies ``robot_agent.twin.task.next_subtask`` to the object poses, with the short-term memory m passed along.
+Options: ``arm_explicit`` (true: the Table-2 phrasing "... with the left arm"), ``task`` (vocabulary name).
+"""
+
+from __future__ import annotations
+
+from robot_agent.robot import RobotObservation
+from robot_agent.twin.task import next_subtask
+from services.brain.backend import BrainBackend
+from services.common.backend import Card
+from services.common.options import check_known, get_bool
+from services.common.twin import require_privileged, warmup_observation
+from trisystem import vocabulary
+
+
+class OracleBrain(BrainBackend):
+    """g_t from privileged truth; reads_privileged is set on its card."""
+
+    name = "oracle"
+
+    def __init__(self, options: dict[str, str] | None = None) -> None:
+        super().__init__(options)
+        check_known(self.options, ("arm_explicit", "task"), self.name)
+        self.arm_explicit = get_bool(self.options, "arm_explicit", False)
+        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
+        self._warmup_obs: RobotObservation | None = None
+
+    def load(self) -> None:
+        self._warmup_obs = warmup_observation()  # builds the twin scene once: nothing else to load
+
+    def warmup(self) -> None:
+        assert self._warmup_obs is not None, "load() first"
+        self.plan(self._warmup_obs, self.vocab.instruction, "")
+
+    def card(self) -> Card:
+        return Card(backend=self.name, cameras=(), reads_privileged=True, task=self.vocab.task,
+                    extra={"arm_explicit": str(self.arm_explicit).lower()})
+
+    def plan(self, obs: RobotObservation, instruction: str, memory: str) -> str:
+        truth = require_privileged(obs, "oracle Brain")
+        if instruction != self.vocab.instruction:
+            raise ValueError(f"the oracle Brain serves {self.vocab.task} only: instruction {instruction!r} is not "
+                             f"{self.vocab.instruction!r}")
+        return next_subtask(truth, memory, self.vocab, arm_explicit=self.arm_explicit)

@@ -1,0 +1,64 @@
+"""The Critic's gRPC servicer: ``Evaluate`` (a progress bin or ``<aci>`` for the active subtask) and ``Describe``."""
+
+from __future__ import annotations
+
+import grpc
+
+from services.common.requests import check_subtask
+from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from services.critic.backend import BACKENDS, CriticBackend, Verdict
+from trisystem.v1 import common_pb2, critic_pb2, critic_pb2_grpc
+
+_KINDS = {
+    "progress": critic_pb2.Verdict.PROGRESS,
+    "anomaly": critic_pb2.Verdict.ANOMALY,
+    "no_verdict": critic_pb2.Verdict.NO_VERDICT,
+}
+
+
+class CriticServicer(critic_pb2_grpc.CriticServicer):
+    """Validates an ``EvaluateRequest`` and asks the backend for its verdict."""
+
+    def __init__(self, server: ModelServer) -> None:
+        self._server = server
+        self._backend: CriticBackend = server.backend  # type: ignore[assignment]
+
+    async def Evaluate(self, request: critic_pb2.EvaluateRequest,
+                       context: grpc.aio.ServicerContext) -> critic_pb2.EvaluateResponse:
+        return await self._server.unary(context, "Evaluate", lambda clock: self._evaluate(request, clock))
+
+    async def Describe(self, request: common_pb2.DescribeRequest,
+                       context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
+        return await self._server.describe(context)
+
+    def _evaluate(self, request: critic_pb2.EvaluateRequest, clock: ModelClock) -> critic_pb2.EvaluateResponse:
+        obs = self._server.decode_observation(request)
+        subtask = check_subtask(request.subtask, self._server.vocab)
+        with clock:
+            verdict = self._backend.evaluate(obs, subtask)
+        return critic_pb2.EvaluateResponse(verdict=verdict_to_proto(verdict, self._server.card.bins),
+                                           model_seconds=clock.seconds)
+
+
+def verdict_to_proto(v: Verdict, bins: int) -> critic_pb2.Verdict:
+    """The wire form of a verdict; ``RuntimeError`` (INTERNAL) for an inconsistent one, a backend bug."""
+    if v.kind not in _KINDS:
+        raise RuntimeError(f"backend returned verdict kind {v.kind!r}")
+    msg = critic_pb2.Verdict(kind=_KINDS[v.kind], text=v.text)
+    if v.kind == "progress":
+        if v.value is None or v.bin is None or not 0 <= v.bin < bins or not -1.0 <= v.value <= 0.0:
+            raise RuntimeError(f"backend returned an inconsistent progress verdict {v}")
+        msg.value, msg.bin = v.value, v.bin
+    return msg
+
+
+SERVICE = ServiceDefinition(
+    name="critic",
+    grpc_name=critic_pb2.DESCRIPTOR.services_by_name["Critic"].full_name,
+    registry=BACKENDS,
+    backend_type=CriticBackend,
+    make_servicer=CriticServicer,
+    add_servicer=critic_pb2_grpc.add_CriticServicer_to_server,
+    default_port=8713,
+    default_backend="oracle",
+)
