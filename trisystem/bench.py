@@ -17,6 +17,7 @@ import numpy as np
 PARTS: dict[str, str] = {
     "twin": "robot_agent.twin.bench",
     "scheduler": "orchestrator.bench",
+    "services": "services.common.bench",
     "transport": "robot_agent.bench",
 }
 
