@@ -79,8 +79,9 @@ async def serve(config: OrchestratorConfig, host: str, link_port: int, http_port
     """Run both servers until SIGTERM / SIGINT, then stop gracefully."""
     orch = Orchestrator(config)
     bound = await orch.start(host, link_port)
+    # A bounded graceful shutdown: an open server-sent-events stream would otherwise hold SIGTERM until its task ends.
     server = uvicorn.Server(uvicorn.Config(create_app(orch), host=host, port=http_port, log_level=log_level,
-                                           lifespan="off"))
+                                           lifespan="off", timeout_graceful_shutdown=1))
     loop = asyncio.get_running_loop()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -5,7 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2; do
+# prometheus (server + promtool) and chromium back the observability and browser tests.
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 prometheus chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

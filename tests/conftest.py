@@ -1,6 +1,51 @@
-"""Suite-wide settings: headless MuJoCo rendering before anything imports mujoco."""
+"""Suite-wide settings and fixtures.
+
+MuJoCo must render headless before anything imports it. ``panel`` is the real five-process stack
+(``trisystem.launcher.Stack``: oracle Brain, scripted Cerebellum, oracle Critic, orchestrator, twin agent) on
+free loopback ports, shared by the control-panel, browser and observability tests.
+"""
+
+from __future__ import annotations
 
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import secrets  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from typing import Any  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Panel:
+    """A running stack as the panel's tests see it."""
+
+    url: str
+    token: str
+    robot: str
+    stack: Any  # trisystem.launcher.Stack
+
+    @property
+    def auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"}
+
+
+@pytest.fixture(scope="module")
+def panel(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Panel]:
+    from trisystem.launcher import Stack, StackConfig, free_ports
+
+    brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
+    config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
+                         critic_port=critic, critic_backend="oracle", home=tmp_path_factory.mktemp("panel-home"))
+    token = secrets.token_urlsafe(24)
+    stack = Stack(config, token)
+    stack.start()
+    try:
+        stack.wait_ready(timeout=180)
+        yield Panel(url=config.http_url, token=token, robot=config.robot_id, stack=stack)
+    finally:
+        stack.stop()
