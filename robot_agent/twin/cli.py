@@ -1,0 +1,301 @@
+"""``trisystem twin``: evaluate the scripted expert, collect LeRobot datasets, render an episode to look at.
+
+    trisystem twin expert-eval --scenario all --episodes 50 --json runs/expert.json
+    trisystem twin collect --scenario ordered --episodes 20 --out data/twin --faults 0.3 --cups-right-only
+    trisystem twin render --scenario fallen --seed 0 --out runs/render
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+SCENARIO_CHOICES = ("ordered", "scattered", "left_cup", "fallen", "all")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value}")
+    return value
+
+
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fault rate in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fault rate in [0, 1], got {value}")
+    return value
+
+
+def home_path(text: str) -> Path:
+    """A command-line path; a relative one is taken under ``$TRISYSTEM_HOME`` when that is set (DESIGN.md §9)."""
+    path = Path(text).expanduser()
+    home = os.environ.get("TRISYSTEM_HOME")
+    return path if path.is_absolute() or not home else Path(home) / path
+
+
+def scenarios_of(choice: str) -> tuple[str, ...]:
+    """The scenarios a ``--scenario`` choice names ("all" = every scenario, in the task's order)."""
+    from robot_agent.twin.task import SCENARIOS
+
+    if choice == "all":
+        return tuple(SCENARIOS)
+    if choice not in SCENARIOS:
+        raise ValueError(f"unknown scenario {choice!r}; choose from {', '.join(SCENARIOS)} or all")
+    return (choice,)
+
+
+# --- expert-eval ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ScenarioScore:
+    """Expert successes over seeded episodes of one scenario."""
+
+    episodes: int = 0
+    success: int = 0
+    failed_seeds: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _episode_config(max_steps: int | None):
+    from robot_agent.twin.episode import EpisodeConfig
+
+    return EpisodeConfig() if max_steps is None else EpisodeConfig(max_steps=max_steps)
+
+
+def expert_eval(scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, max_steps: int | None = None,
+                progress: bool = True) -> dict[str, ScenarioScore]:
+    """Run the scripted expert (faults off, rendering off) on ``episodes`` seeds of each scenario."""
+    from tqdm import tqdm
+
+    from robot_agent.twin.env import TablewareEnv, TwinConfig
+    from robot_agent.twin.episode import run_expert_episode
+
+    episode_config = _episode_config(max_steps)
+
+    scores = {s: ScenarioScore() for s in scenarios}
+    env = TablewareEnv(TwinConfig(render=False))
+    try:
+        with tqdm(total=episodes * len(scenarios), desc="expert-eval", unit="ep", disable=not progress,
+                  file=sys.stderr) as bar:
+            for scenario in scenarios:
+                score = scores[scenario]
+                for seed in range(seed_start, seed_start + episodes):
+                    t0 = time.perf_counter()
+                    result = run_expert_episode(env, scenario, seed, config=episode_config)
+                    score.seconds += time.perf_counter() - t0
+                    score.episodes += 1
+                    if result.success:
+                        score.success += 1
+                    else:
+                        score.failed_seeds.append(seed)
+                    bar.set_postfix_str(f"{scenario} {score.success}/{score.episodes}")
+                    bar.update()
+    finally:
+        env.close()
+    return scores
+
+
+def format_table(scores: dict[str, ScenarioScore]) -> str:
+    """The per-scenario success table as text."""
+    lines = [f"{'scenario':<10} {'episodes':>8} {'success':>8} {'rate':>7} {'s/episode':>10}"]
+    for name, s in scores.items():
+        rate = s.success / s.episodes if s.episodes else 0.0
+        per = s.seconds / s.episodes if s.episodes else 0.0
+        lines.append(f"{name:<10} {s.episodes:>8} {s.success:>8} {rate:>7.1%} {per:>10.2f}")
+    return "\n".join(lines)
+
+
+def _cmd_expert_eval(args: argparse.Namespace) -> int:
+    scores = expert_eval(scenarios_of(args.scenario), args.episodes, args.seed_start, args.max_steps,
+                         progress=not args.no_progress)
+    print(format_table(scores))
+    for name, s in scores.items():
+        if s.failed_seeds:
+            print(f"{name}: failed seeds {s.failed_seeds}")
+    report = {"scenarios": {name: {"episodes": s.episodes, "success": s.success, "failed_seeds": s.failed_seeds}
+                            for name, s in scores.items()}}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.json}")
+    return 0
+
+
+# --- collect -------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CollectSummary:
+    """What a collection run wrote."""
+
+    out: Path
+    episodes: int
+    frames: int
+    success: int
+    seconds: float
+
+
+def episode_metadata(result, fault_rate: float, cups_right_only: bool) -> dict:
+    """Episode-level columns for ``meta/episodes``: how the episode was made, its outcome and its true segments
+    (one per attempt, so a retry after an anomaly is a boundary even though the subtask text repeats)."""
+    segs = result.segments
+    return {
+        "scenario": result.scenario,
+        "seed": int(result.seed),
+        "success": bool(result.success),
+        "fault_rate": float(fault_rate),
+        "cups_right_only": bool(cups_right_only),
+        "push_frame": -1 if result.push_frame is None else int(result.push_frame),
+        "segments/start": [int(x.start) for x in segs],
+        "segments/end": [int(x.end) for x in segs],
+        "segments/subtask": [x.subtask for x in segs],
+        "segments/subtask_index": [int(x.subtask_index) for x in segs],
+        "segments/outcome": [x.outcome for x in segs],
+        "segments/fault": [x.fault for x in segs],
+    }
+
+
+def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, fault_rate: float = 0.0,
+            cups_right_only: bool = False, append: bool = False, max_steps: int | None = None,
+            progress: bool = True) -> CollectSummary:
+    """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
+
+    Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
+    once the episode ran) are attached before the episode's rows are written.
+    """
+    from tqdm import tqdm
+
+    from robot_agent.twin.env import TablewareEnv, TwinConfig
+    from robot_agent.twin.episode import FaultConfig, run_expert_episode
+    from robot_agent.twin.recording import DatasetConfig, DatasetWriter
+
+    env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
+    faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
+    episode_config = _episode_config(max_steps)
+    config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
+                           image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names))
+    t0 = time.perf_counter()
+    success = 0
+    try:
+        with DatasetWriter(out, config, append=append) as writer, \
+                tqdm(total=episodes * len(scenarios), desc="collect", unit="ep", disable=not progress,
+                     file=sys.stderr) as bar:
+            start_episodes, start_frames = writer.num_episodes, writer.num_frames
+            for scenario in scenarios:
+                for seed in range(seed_start, seed_start + episodes):
+                    writer.begin_episode()
+
+                    def on_step(step, _w=writer) -> None:
+                        _w.add_frame(step.state, step.action, step.images, timestamp=step.timestamp,
+                                     subtask=step.subtask, fault=step.fault)
+
+                    result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
+                                                config=episode_config)
+                    # anomaly flags are known only once each segment ended
+                    writer.set_labels(result.subtasks, result.anomaly, result.faults)
+                    writer.end_episode(**episode_metadata(result, fault_rate, cups_right_only))
+                    success += int(result.success)
+                    bar.set_postfix_str(f"{scenario} ok {success}")
+                    bar.update()
+            written_episodes = writer.num_episodes - start_episodes
+            written_frames = writer.num_frames - start_frames
+    finally:
+        env.close()
+    return CollectSummary(out=out, episodes=written_episodes, frames=written_frames, success=success,
+                          seconds=time.perf_counter() - t0)
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    summary = collect(args.out, scenarios_of(args.scenario), args.episodes, args.seed_start, args.faults,
+                      args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress)
+    rate = summary.episodes / summary.seconds * 60 if summary.seconds else 0.0
+    print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes) "
+          f"to {summary.out} in {summary.seconds:.1f} s ({rate:.2f} episodes/min)")
+    return 0
+
+
+# --- render --------------------------------------------------------------------------------------------------
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from robot_agent.twin.render import render_episode
+
+    result = render_episode(args.scenario, args.seed, args.out, fault_rate=args.faults, cells=args.cells,
+                            max_steps=args.max_steps)
+    print(f"{args.scenario} seed {args.seed}: {'success' if result.success else 'FAILED'} in {result.frames} frames")
+    print(f"video: {result.video}")
+    print(f"contact sheet: {result.contact_sheet}")
+    return 0
+
+
+# --- parser --------------------------------------------------------------------------------------------------
+
+
+def _common(p: argparse.ArgumentParser, all_allowed: bool = True) -> None:
+    choices = SCENARIO_CHOICES if all_allowed else SCENARIO_CHOICES[:-1]
+    p.add_argument("--scenario", required=True, choices=choices, help="layout generator (paper §4.1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--max-steps", type=_positive_int, default=None, metavar="N",
+                   help="cut each episode after N control steps (default: the episode runner's limit)")
+
+
+def register(parser: argparse.ArgumentParser, name: str) -> None:
+    """Add the ``twin`` group's commands to ``parser`` (called by the ``trisystem`` console script)."""
+    sub = parser.add_subparsers(dest="twin_command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("expert-eval", help="success rate of the scripted expert per scenario (faults off)",
+                       description="Run the scripted expert on seeded episodes and print a success table.")
+    _common(p)
+    p.add_argument("--episodes", required=True, type=_positive_int, metavar="N", help="episodes per scenario")
+    p.add_argument("--seed-start", type=_seed, default=0, metavar="S", help="first seed (default 0)")
+    p.add_argument("--json", required=True, type=home_path, metavar="OUT",
+                   help="write the table here as JSON (relative: under $TRISYSTEM_HOME if set)")
+    p.set_defaults(func=_cmd_expert_eval)
+
+    p = sub.add_parser("collect", help="record expert episodes as a LeRobot v3.0 dataset",
+                       description="Record expert episodes (three cameras, state, action, ground truth).")
+    _common(p)
+    p.add_argument("--episodes", required=True, type=_positive_int, metavar="N", help="episodes per scenario")
+    p.add_argument("--seed-start", type=_seed, default=0, metavar="S", help="first seed (default 0)")
+    p.add_argument("--out", required=True, type=home_path, metavar="DIR",
+                   help="dataset directory (relative: under $TRISYSTEM_HOME if set)")
+    p.add_argument("--faults", type=_rate, default=0.0, metavar="RATE",
+                   help="probability of an injected fault per subtask (missed grasp, drop, hesitation, jitter)")
+    p.add_argument("--cups-right-only", action="store_true",
+                   help="lay cups out only on the right (the paper's training restriction; left_cup stays OOD)")
+    p.add_argument("--append", action="store_true", help="add episodes to an existing dataset in DIR")
+    p.set_defaults(func=_cmd_collect)
+
+    p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",
+                       description="Render one expert episode: an mp4 of the three cameras and a PNG contact sheet "
+                                   "of head-camera frames with subtask and time.")
+    _common(p, all_allowed=False)
+    p.add_argument("--seed", required=True, type=_seed, metavar="S")
+    p.add_argument("--out", required=True, type=home_path, metavar="DIR", help="where the mp4 and PNG go")
+    p.add_argument("--faults", type=_rate, default=0.0, metavar="RATE", help="fault injection rate (default off)")
+    p.add_argument("--cells", type=_positive_int, default=24, metavar="N", help="frames on the contact sheet")
+    p.set_defaults(func=_cmd_render)
