@@ -1,0 +1,537 @@
+"""The embedded default deployment: the five processes on loopback, no Docker (DESIGN.md §9).
+
+``trisystem up`` starts the Brain, Cerebellum and Critic servers, the orchestrator and the twin agent as
+subprocesses, waits until every model server's gRPC health says SERVING, the orchestrator's ``/api/health``
+answers and the agent is connected, then keeps them running until Ctrl-C or SIGTERM and stops them all.
+
+``trisystem run --scenario fallen --mode tri --seed 0`` uses a running stack, or brings one up itself and shuts
+down what it started; it starts one task through the REST API (``POST /api/tasks`` with the bearer token), waits for
+the episode's end, writes the timeline PNG next to the orchestrator's trace, summary and head-camera video in
+``runs/<id>/``, and prints the outcome and the folder.
+
+Each child's output goes to ``$TRISYSTEM_HOME/runs/stack/<name>.log``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
+TOKEN_ENV = "TRISYSTEM_TOKEN"
+HOME_ENV = "TRISYSTEM_HOME"
+
+
+class StackError(RuntimeError):
+    """The stack could not be brought up (or a task could not be run); the message says which part and why."""
+
+
+def home_dir() -> Path:
+    """``$TRISYSTEM_HOME`` or the working directory: where ``runs/`` goes."""
+    return Path(os.environ.get(HOME_ENV) or Path.cwd()).resolve()
+
+
+@dataclass
+class StackConfig:
+    """Ports and backends of the local stack (DESIGN.md §9 defaults)."""
+
+    host: str = "127.0.0.1"
+    http_port: int = 8700
+    link_port: int = 8701
+    brain_port: int = 8711
+    cerebellum_port: int = 8712
+    critic_port: int = 8713
+    brain_backend: str = "oracle"
+    cerebellum_backend: str = "scripted"
+    critic_backend: str | None = None  # None: the learned critic if its checkpoint exists, else the oracle
+    robot: str = "twin"
+    robot_id: str = "twin-0"
+    home: Path = field(default_factory=home_dir)
+    health_timeout_s: float = 180.0
+    agent_log: Path | None = None  # the agent's per-tick JSON lines, if wanted
+    with_agent: bool = True  # False: the caller runs the agent itself (tests and the jitter benchmark do)
+    orchestrator_args: tuple[str, ...] = ()  # extra ``trisystem orchestrator`` options (e.g. a shorter time limit)
+    log_dir: Path | None = None  # default <home>/runs/stack
+
+    def critic(self) -> tuple[str, list[str]]:
+        """The Critic backend and its options: ``florence2`` on ``models/critic/tiny`` when present."""
+        if self.critic_backend is not None:
+            return self.critic_backend, []
+        if LEARNED_CRITIC.is_dir():
+            return "florence2", ["--option", f"checkpoint={LEARNED_CRITIC}"]
+        return "oracle", []
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{self.host}:{self.http_port}"
+
+
+@dataclass
+class Child:
+    """One process of the stack and how to tell that it is ready."""
+
+    name: str
+    argv: list[str]
+    ready: Callable[[], bool]
+    what: str  # what ``ready`` waits for, for messages
+    log: Path | None = None
+    process: subprocess.Popen[bytes] | None = None
+
+    def log_tail(self, lines: int = 15) -> str:
+        if self.log is None or not self.log.exists():
+            return ""
+        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+
+
+def grpc_serving(address: str, timeout: float = 1.0) -> bool:
+    """Whether the gRPC server at ``address`` reports SERVING on its overall health."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(address) as channel:
+        try:
+            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""),
+                                                              timeout=timeout)
+        except grpc.RpcError:
+            return False
+    return reply.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def http_json(method: str, url: str, body: dict[str, Any] | None = None, token: str | None = None,
+              timeout: float = 5.0) -> tuple[int, Any]:
+    """One HTTP request with a JSON body/answer: ``(status, decoded body)``; ``(0, reason)`` if nothing answered."""
+    data = json.dumps(body).encode() if body is not None else None
+    request = urllib.request.Request(url, data=data, method=method)
+    request.add_header("Accept", "application/json")
+    if data is not None:
+        request.add_header("Content-Type", "application/json")
+    if token:
+        request.add_header("Authorization", f"Bearer {token}")
+    try:
+        with urllib.request.urlopen(request, timeout=timeout) as reply:
+            raw = reply.read()
+            return reply.status, json.loads(raw) if raw else None
+    except urllib.error.HTTPError as e:
+        raw = e.read()
+        try:
+            return e.code, json.loads(raw)
+        except ValueError:
+            return e.code, raw.decode(errors="replace")
+    except (urllib.error.URLError, OSError) as e:
+        return 0, str(e)
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether nothing listens on ``host:port`` (a bind test, as the servers will bind)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the servers do: TIME_WAIT is no conflict
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_ports(n: int, host: str = "127.0.0.1", with_metrics: int = 0) -> list[int]:
+    """``n`` ports free right now; the first ``with_metrics`` also have port + 1000 free (model servers)."""
+    rng = random.Random()
+    out: list[int] = []
+    while len(out) < n:
+        p = rng.randrange(20000, 40000)
+        need = [p, p + 1000] if len(out) < with_metrics else [p]
+        if p not in out and all(port_free(host, q) for q in need):
+            out.append(p)
+    return out
+
+
+def orchestrator_up(config: StackConfig) -> bool:
+    """Whether an orchestrator answers ``/api/health`` at the configured port."""
+    status, _ = http_json("GET", f"{config.http_url}/api/health", timeout=1.0)
+    return status == 200
+
+
+def robot_connected(config: StackConfig, robot_id: str | None = None) -> bool:
+    """Whether the orchestrator lists ``robot_id`` among its connected agents."""
+    status, robots = http_json("GET", f"{config.http_url}/api/robots", timeout=1.0)
+    wanted = robot_id or config.robot_id
+    return status == 200 and any(r.get("id") == wanted for r in robots or [])
+
+
+class Stack:
+    """The five processes of the local stack, started and stopped together."""
+
+    def __init__(self, config: StackConfig, token: str) -> None:
+        self.config = config
+        self.token = token
+        self.log_dir = config.log_dir or config.home / "runs" / "stack"
+        self.children = self._children()
+
+    def _children(self) -> list[Child]:
+        c = self.config
+        cli = [sys.executable, "-m", "trisystem.cli"]
+        critic, critic_options = c.critic()
+
+        def server(name: str, backend: str, port: int, extra: list[str]) -> Child:
+            address = f"{c.host}:{port}"
+            return Child(name, [*cli, "serve", name, "--backend", backend, "--host", c.host, "--port", str(port),
+                                "--metrics-port", str(port + 1000), *extra],
+                         lambda: grpc_serving(address), f"gRPC health SERVING on {address}")
+
+        agent = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
+                 "--robot-id", c.robot_id]
+        if c.agent_log is not None:
+            agent += ["--log", str(c.agent_log)]
+        children = [
+            server("brain", c.brain_backend, c.brain_port, []),
+            server("cerebellum", c.cerebellum_backend, c.cerebellum_port, []),
+            server("critic", critic, c.critic_port, critic_options),
+            Child("orchestrator", [*cli, "orchestrator", "--host", c.host, "--http-port", str(c.http_port),
+                                   "--link-port", str(c.link_port), "--brain", f"{c.host}:{c.brain_port}",
+                                   "--cerebellum", f"{c.host}:{c.cerebellum_port}",
+                                   "--critic", f"{c.host}:{c.critic_port}", *c.orchestrator_args],
+                  lambda: orchestrator_up(c), f"GET {c.http_url}/api/health = 200"),
+        ]
+        if c.with_agent:
+            children.append(Child("agent", agent, lambda: robot_connected(c),
+                                  f"robot {c.robot_id} listed by GET /api/robots"))
+        return children
+
+    def child(self, name: str) -> Child:
+        """The child called ``name`` ("brain", "cerebellum", "critic", "orchestrator", "agent")."""
+        for ch in self.children:
+            if ch.name == name:
+                return ch
+        raise KeyError(f"no child {name!r}; children: {[c.name for c in self.children]}")
+
+    def ports(self) -> list[int]:
+        """Every port the stack listens on: gRPC and metrics of each server, the orchestrator's two."""
+        c = self.config
+        servers = (c.brain_port, c.cerebellum_port, c.critic_port)
+        return [*servers, *(p + 1000 for p in servers), c.http_port, c.link_port]
+
+    def start(self) -> None:
+        """Spawn every child (all at once: the agent and the orchestrator redial until their peers are up).
+
+        ``StackError`` if a port is taken: a health check would otherwise pass against someone else's server.
+        """
+        taken = [p for p in self.ports() if not port_free(self.config.host, p)]
+        if taken:
+            raise StackError(f"ports already in use on {self.config.host}: {taken} (another stack running?)")
+        for ch in self.children:
+            self._spawn(ch)
+
+    def _spawn(self, ch: Child) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, **{TOKEN_ENV: self.token, HOME_ENV: str(self.config.home)})
+        env.setdefault("MUJOCO_GL", "egl")
+        env.setdefault("PYOPENGL_PLATFORM", "egl")
+        ch.log = self.log_dir / f"{ch.name}.log"
+        with ch.log.open("ab") as log:
+            # Own session: a Ctrl-C in the terminal reaches only the launcher, which stops children in order.
+            ch.process = subprocess.Popen(ch.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                          env=env, cwd=self.config.home, start_new_session=True)
+
+    def restart(self, name: str, timeout: float = 60.0) -> None:
+        """Start child ``name`` again (after ``kill``) and wait until it is ready."""
+        ch = self.child(name)
+        if ch.process is not None and ch.process.poll() is None:
+            raise StackError(f"{name} is still running (pid {ch.process.pid})")
+        self._spawn(ch)
+        deadline = time.monotonic() + timeout
+        while not ch.ready():
+            self._check_alive(ch)
+            if time.monotonic() > deadline:
+                raise StackError(f"{name} not ready {timeout:.0f} s after restart; log {ch.log}:\n{ch.log_tail()}")
+            time.sleep(0.2)
+
+    def wait_ready(self, timeout: float | None = None, progress: Callable[[str], None] | None = None) -> float:
+        """Block until every child is ready; returns the seconds it took. ``StackError`` if one exits or times out."""
+        t0 = time.monotonic()
+        deadline = t0 + (timeout if timeout is not None else self.config.health_timeout_s)
+        pending = list(self.children)
+        while pending:
+            for ch in list(pending):
+                self._check_alive(ch)
+                if ch.ready():
+                    pending.remove(ch)
+                    if progress:
+                        progress(f"{ch.name} ready ({ch.what}) after {time.monotonic() - t0:.1f} s")
+            if pending and time.monotonic() > deadline:
+                ch = pending[0]
+                raise StackError(f"{ch.name} not ready after {time.monotonic() - t0:.0f} s (waiting for {ch.what}); "
+                                 f"log {ch.log}:\n{ch.log_tail()}")
+            if pending:
+                time.sleep(0.25)
+        return time.monotonic() - t0
+
+    def _check_alive(self, ch: Child) -> None:
+        if ch.process is not None and ch.process.poll() is not None:
+            raise StackError(f"{ch.name} exited with code {ch.process.returncode}; log {ch.log}:\n{ch.log_tail()}")
+
+    def dead(self) -> list[Child]:
+        """Children that have exited."""
+        return [ch for ch in self.children if ch.process is not None and ch.process.poll() is not None]
+
+    def kill(self, name: str) -> None:
+        """SIGKILL one child (tests use this to fail a server mid-episode)."""
+        ch = self.child(name)
+        if ch.process is not None and ch.process.poll() is None:
+            ch.process.kill()
+            ch.process.wait(5)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM every child, the agent first and the model servers last; SIGKILL what is left after ``timeout``."""
+        running = [ch for ch in reversed(self.children) if ch.process is not None and ch.process.poll() is None]
+        for ch in running:
+            with contextlib.suppress(ProcessLookupError):
+                ch.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for ch in running:
+            try:
+                ch.process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                ch.process.kill()
+                ch.process.wait(5)
+
+    def __enter__(self) -> Stack:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def control_token(home: Path) -> str:
+    """The control-panel token: ``$TRISYSTEM_TOKEN``, else the orchestrator's token file (created if absent)."""
+    from orchestrator.api.auth import resolve_token
+
+    return resolve_token(home)
+
+
+# ---- trisystem run --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """How one ``trisystem run`` episode ended."""
+
+    task_id: str
+    state: str
+    run_dir: Path | None
+    status: dict[str, Any]
+    files: dict[str, Path]
+
+    @property
+    def succeeded(self) -> bool:
+        return self.state == "succeeded"
+
+
+def start_task(config: StackConfig, token: str, *, scenario: str, mode: str, seed: int,
+               time_limit_s: float | None) -> str:
+    """``POST /api/tasks``; the task id, or ``StackError`` with the API's answer."""
+    body: dict[str, Any] = {"mode": mode, "robot": config.robot_id, "scenario": scenario, "seed": seed}
+    if time_limit_s is not None:
+        body["time_limit_s"] = time_limit_s
+    status, reply = http_json("POST", f"{config.http_url}/api/tasks", body, token=token)
+    if status != 201:
+        raise StackError(f"POST /api/tasks answered {status}: {reply}")
+    return str(reply["id"])
+
+
+def wait_task(config: StackConfig, task_id: str, *, poll_s: float = 0.5, timeout_s: float | None = None,
+              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Poll ``GET /api/tasks/{id}`` until the task is done; its final status."""
+    url = f"{config.http_url}/api/tasks/{task_id}"
+    t0 = time.monotonic()
+    last = None
+    while True:
+        status, task = http_json("GET", url)
+        if status != 200:
+            raise StackError(f"GET {url} answered {status}: {task}")
+        line = (task["state"], task.get("current_subtask"))
+        if progress and line != last:
+            progress(f"[{time.monotonic() - t0:6.1f} s] {task['state']}: {task.get('current_subtask') or ''}")
+            last = line
+        if task.get("done"):
+            return task
+        if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+            raise StackError(f"task {task_id} not done after {timeout_s:.0f} s (state {task['state']})")
+        time.sleep(poll_s)
+
+
+def run_episode(config: StackConfig, *, scenario: str, mode: str, seed: int, time_limit_s: float | None,
+                progress: Callable[[str], None] | None = None) -> RunResult:
+    """Run one episode on the stack at ``config`` (bringing it up if none answers) and write its report."""
+    from orchestrator.report import make_report, report_files
+
+    say = progress or (lambda s: None)
+    token = control_token(config.home)
+    stack: Stack | None = None
+    try:
+        if orchestrator_up(config):
+            say(f"using the stack already running at {config.http_url}")
+        else:
+            stack = Stack(config, token)
+            say(f"starting the local stack (logs in {stack.log_dir})")
+            stack.start()
+            took = stack.wait_ready(progress=say)
+            say(f"stack ready in {took:.1f} s")
+        _wait_robot(config, stack)
+        task_id = start_task(config, token, scenario=scenario, mode=mode, seed=seed, time_limit_s=time_limit_s)
+        say(f"task {task_id}: {mode} on {scenario} seed {seed}")
+        try:
+            status = wait_task(config, task_id, progress=say)
+        except KeyboardInterrupt:
+            http_json("POST", f"{config.http_url}/api/tasks/{task_id}/stop", token=token)
+            raise
+        run_dir = Path(status["run_dir"]) if status.get("run_dir") else None
+        files: dict[str, Path] = {}
+        if run_dir is not None:
+            _wait_files(run_dir)
+            files = report_files(run_dir)
+            if "timeline" not in files:  # an orchestrator started without reports: draw it here
+                files = make_report(run_dir)
+        return RunResult(task_id, status["state"], run_dir, status, files)
+    finally:
+        if stack is not None:
+            say("stopping the stack it started")
+            stack.stop()
+
+
+def _wait_robot(config: StackConfig, stack: Stack | None, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not robot_connected(config):
+        if stack is not None:
+            stack._check_alive(stack.child("agent"))
+        if time.monotonic() > deadline:
+            raise StackError(f"robot {config.robot_id} is not connected to {config.http_url} after {timeout:.0f} s")
+        time.sleep(0.25)
+
+
+def _wait_files(run_dir: Path, timeout: float = 30.0) -> None:
+    """The orchestrator finishes the video and the timeline just before the task reads as done; on a busy
+    machine the files can trail the state by a moment."""
+    deadline = time.monotonic() + timeout
+    while not all((run_dir / n).exists() for n in ("summary.json", "timeline.png")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+
+
+# ---- CLI ----------------------------------------------------------------------------------------------------
+
+
+def register(parser: argparse.ArgumentParser, name: str) -> None:
+    """Fill the parser of ``trisystem up`` or ``trisystem run``."""
+    parser.add_argument("--critic-backend", default=None,
+                        help="Critic backend (default: florence2 on models/critic/tiny if present, else oracle)")
+    parser.add_argument("--brain-backend", default="oracle")
+    parser.add_argument("--cerebellum-backend", default="scripted")
+    parser.add_argument("--robot-id", default="twin-0")
+    parser.add_argument("--http-port", type=int, default=8700, help="orchestrator panel, REST API, /metrics")
+    parser.add_argument("--link-port", type=int, default=8701, help="orchestrator AgentLink gRPC")
+    parser.add_argument("--brain-port", type=int, default=8711, help="(metrics on port + 1000, as for the others)")
+    parser.add_argument("--cerebellum-port", type=int, default=8712)
+    parser.add_argument("--critic-port", type=int, default=8713)
+    if name == "up":
+        parser.set_defaults(func=_up)
+        return
+    parser.add_argument("--scenario", default="fallen", help="twin scenario: ordered, scattered, left_cup, fallen")
+    parser.add_argument("--mode", default="tri", choices=("tri", "dual", "single"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--time-limit", type=float, default=None, help="episode time limit in seconds")
+    parser.add_argument("--json", type=Path, default=None, help="also write the final task status here")
+    parser.set_defaults(func=_run)
+
+
+def _config(args: argparse.Namespace) -> StackConfig:
+    return StackConfig(http_port=args.http_port, link_port=args.link_port, brain_port=args.brain_port,
+                       cerebellum_port=args.cerebellum_port, critic_port=args.critic_port,
+                       brain_backend=args.brain_backend,
+                       cerebellum_backend=args.cerebellum_backend, critic_backend=args.critic_backend,
+                       robot_id=args.robot_id)
+
+
+def _say(line: str) -> None:
+    print(f"trisystem: {line}", flush=True)
+
+
+def _up(args: argparse.Namespace) -> int:
+    config = _config(args)
+    if orchestrator_up(config):
+        print(f"trisystem up: an orchestrator already answers at {config.http_url}", file=sys.stderr)
+        return 1
+    stack = Stack(config, control_token(config.home))
+    stopping = False
+
+    def _stop(signum: int, frame: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    try:
+        stack.start()
+        took = stack.wait_ready(progress=_say)
+        critic, _ = config.critic()
+        _say(f"all five processes ready in {took:.1f} s (critic backend: {critic})")
+        for ch in stack.children:
+            _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
+        _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
+        reported: set[str] = set()
+        while not stopping:
+            for ch in stack.dead():
+                if ch.name not in reported:
+                    reported.add(ch.name)
+                    _say(f"warning: {ch.name} exited with code {ch.process.returncode}; see {ch.log}")
+            time.sleep(0.5)
+    except StackError as e:
+        print(f"trisystem up: {e}", file=sys.stderr)
+        return 1
+    finally:
+        t0 = time.monotonic()
+        stack.stop()
+        _say(f"stopped in {time.monotonic() - t0:.1f} s")
+    return 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM behaves like Ctrl-C, so the stack ``run`` started is always shut down."""
+    raise KeyboardInterrupt
+
+
+def _run(args: argparse.Namespace) -> int:
+    config = _config(args)
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        result = run_episode(config, scenario=args.scenario, mode=args.mode, seed=args.seed,
+                             time_limit_s=args.time_limit, progress=_say)
+    except StackError as e:
+        print(f"trisystem run: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("trisystem run: interrupted", file=sys.stderr)
+        return 130
+    s = result.status
+    _say(f"outcome: {result.state}" + (f" ({s['reason']})" if s.get("reason") else "")
+         + (f", twin success: {s['twin_success']}" if s.get("twin_success") is not None else ""))
+    _say(f"Brain calls {s.get('brain_calls')}, preemptions {s.get('preemptions')}")
+    _say(f"run folder: {result.run_dir}")
+    for name, path in sorted(result.files.items()):
+        _say(f"  {name}: {path}")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(s, indent=2) + "\n")
+    return 0 if result.succeeded else 1
