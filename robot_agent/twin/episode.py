@@ -1,0 +1,246 @@
+"""One expert episode on the twin, executed the way the runtime executes it: chunk after chunk, replanned from
+fresh observations, with the subtask chosen by the oracle Brain logic (``task.next_subtask``).
+
+A segment is one attempt at one subtask. It ends when the oracle Critic's progress reaches completion (the goal
+holds, the gripper has let go, the arm has withdrawn), or in an anomaly: a cup knocked over by *Fallen*'s push, a
+dropped object or a missed grasp (the last two injected by ``FaultConfig``). Like the orchestrator on an event, the
+runner then discards the rest of the chunk and asks for the next subtask. Per-frame ground truth: the subtask text
+and its index in ``vocab.all_texts``, whether the frame belongs to a segment that ended in an anomaly, and the fault
+kind active at that frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot_agent.robot import PrivilegedTruth
+from robot_agent.twin import task
+from robot_agent.twin.env import TablewareEnv
+from robot_agent.twin.expert import ExpertPlanner
+from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
+from robot_agent.twin.tableware import CUPS
+from trisystem import vocabulary
+from trisystem.vocabulary import Vocabulary
+
+COMPLETE = 0.96  # the oracle Critic's completion level (V > tau_succ)
+DROP_SETTLE = 15  # frames after a drop before the segment is declared anomalous (the fall is visible)
+MISS_SETTLE = 8  # frames after an empty close (the arm starts lifting nothing)
+PUSH_SETTLE = 2  # frames after the cup is detected fallen
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One control step as it happens: the observation (images only when rendering), the action then applied.
+
+    ``anomaly`` flags are only known once a segment ends; they are in ``EpisodeResult``.
+    """
+
+    frame_index: int
+    timestamp: float
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    action: np.ndarray
+    subtask: str
+    subtask_index: int
+    fault: str
+    truth: PrivilegedTruth
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Frames [start, end) spent on one attempt at ``subtask``; ``outcome`` is completed, anomaly or timeout."""
+
+    start: int
+    end: int
+    subtask: str
+    subtask_index: int
+    outcome: str
+    fault: str = NO_FAULT
+
+    @property
+    def anomaly(self) -> bool:
+        return self.outcome == "anomaly"
+
+
+@dataclass
+class EpisodeResult:
+    """Per-frame labels and the outcome of one expert episode."""
+
+    scenario: str
+    seed: int
+    success: bool
+    steps: int
+    subtasks: list[str] = field(default_factory=list)
+    subtask_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    anomaly: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    faults: list[str] = field(default_factory=list)
+    segments: list[Segment] = field(default_factory=list)
+    states: np.ndarray = field(default_factory=lambda: np.zeros((0, 14), dtype=np.float32))
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 14), dtype=np.float32))
+    push_frame: int | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Chunking and limits of an episode."""
+
+    horizon: int = 50
+    max_steps: int = 2400  # 120 s at 20 Hz
+    arm_explicit: bool = False
+
+
+class _Attempt:
+    """Book-keeping of the segment in progress."""
+
+    def __init__(self, subtask: str, index: int, start: int, fault: str) -> None:
+        self.subtask, self.index, self.start, self.fault = subtask, index, start, fault
+        self.fault_active = False  # the fault is being applied now
+        self.anomaly_at: int | None = None  # frame at which the segment must end as an anomaly
+        self.hesitation_left = 0
+        self.hesitation_at = -1
+        self.dropped = False
+
+
+def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: FaultConfig | None = None,
+                       on_step: Callable[[StepRecord], None] | None = None,
+                       config: EpisodeConfig | None = None, planner: ExpertPlanner | None = None,
+                       vocab: Vocabulary | None = None) -> EpisodeResult:
+    """Run the scripted expert on ``scenario``/``seed`` until the task is done or ``max_steps``.
+
+    Faults (when ``faults`` is given) are drawn from a generator seeded by (seed, scenario), so the same call
+    gives the same episode. ``on_step`` gets a ``StepRecord`` per control step (frames present when the env
+    renders), so a recorder can stream video without holding the episode in memory.
+    """
+    cfg = config or EpisodeConfig()
+    vocab = vocab or vocabulary.load()
+    planner = planner or ExpertPlanner(vocab=vocab)
+    all_texts = vocab.all_texts
+    rng = np.random.default_rng([int(seed), 7919, len(scenario)])
+    env.reset(scenario, seed)
+
+    labels: list[str] = []
+    fault_labels: list[str] = []
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    segments: list[Segment] = []
+    attempted: set[str] = set()
+    frame = 0
+    push_frame: int | None = None
+    attempt: _Attempt | None = None
+
+    def close(outcome: str) -> None:
+        nonlocal attempt
+        assert attempt is not None
+        segments.append(Segment(attempt.start, frame, attempt.subtask, attempt.index, outcome,
+                                attempt.fault if attempt.fault else NO_FAULT))
+        attempt = None
+
+    while frame < cfg.max_steps:
+        truth = env.truth()
+        subtask = task.next_subtask(truth, "", vocab, arm_explicit=cfg.arm_explicit)
+        if subtask == vocab.terminal:
+            break
+        base = vocab.base_of(subtask).text
+        fault = NO_FAULT
+        if base not in attempted:
+            held = not vocab.base_of(subtask).recovery
+            fault = draw_fault(faults, rng, grasp_possible=held)
+            attempted.add(base)
+        attempt = _Attempt(subtask, all_texts.index(subtask), frame, fault)
+        if fault == "hesitation":
+            lo, hi = faults.hesitation_frames if faults else (10, 30)
+            attempt.hesitation_at = frame + int(rng.integers(5, 60))
+            attempt.hesitation_left = int(rng.integers(lo, hi + 1))
+        fallen_before = set(task.fallen_objects(truth))
+        ended = False
+        while not ended and frame < cfg.max_steps:
+            obs_state = env.state()
+            truth = env.truth()
+            plan = planner.plan(obs_state, truth, subtask, cfg.horizon, miss_grasp=fault == "missed_grasp")
+            i = 0
+            prev_action = plan.actions[0]
+            while i < len(plan.actions) and frame < cfg.max_steps:
+                state = env.state()
+                action = plan.actions[i].astype(np.float64)
+                frame_fault = NO_FAULT
+                if attempt.hesitation_left > 0 and frame >= attempt.hesitation_at:
+                    action = prev_action.astype(np.float64)
+                    attempt.hesitation_left -= 1
+                    frame_fault = "hesitation"
+                else:
+                    i += 1
+                if fault == "jitter":
+                    noise = rng.normal(0.0, faults.jitter_std if faults else 0.006, size=14)
+                    noise[[6, 13]] = 0.0
+                    action = action + noise
+                    frame_fault = "jitter"
+                if fault == "drop" and plan.phases[max(i - 1, 0)] in ("lift", "carry"):
+                    obj_z = max(truth.pose(n).position[2] for n in _moved(subtask, vocab, truth))
+                    if attempt.dropped or obj_z > 0.02:
+                        if not attempt.dropped:
+                            attempt.dropped = True
+                            attempt.anomaly_at = frame + DROP_SETTLE
+                        action = action.copy()
+                        action[[6, 13]] = 1.0
+                if attempt.dropped:
+                    frame_fault = "drop"
+                if fault == "missed_grasp":
+                    frame_fault = "missed_grasp"
+                    arm_k = 0 if plan.arm == "left" else 1
+                    if attempt.anomaly_at is None and plan.phases[max(i - 1, 0)] in ("lift", "carry") \
+                            and state[7 * arm_k + 6] < 0.04:
+                        attempt.anomaly_at = frame + MISS_SETTLE
+                if env.push_started_at is not None and push_frame is None:
+                    push_frame = frame
+                new_fallen = set(task.fallen_objects(truth)) - fallen_before
+                if new_fallen and attempt.anomaly_at is None:
+                    attempt.anomaly_at = frame + PUSH_SETTLE
+                    if not attempt.fault:
+                        pushed = push_frame is not None and push_frame >= attempt.start
+                        attempt.fault = "push" if pushed else "knocked_over"
+                if attempt.fault in ("push", "knocked_over"):
+                    frame_fault = attempt.fault
+                record = StepRecord(frame, frame / env.spec.control_hz, env.render() if env.config.render else {},
+                                    state, action.astype(np.float32), subtask, attempt.index, frame_fault, truth)
+                if on_step is not None:
+                    on_step(record)
+                env.step(action)
+                prev_action = action
+                labels.append(subtask)
+                fault_labels.append(frame_fault)
+                states.append(state)
+                actions.append(action.astype(np.float32))
+                frame += 1
+                if attempt.anomaly_at is not None and frame >= attempt.anomaly_at:
+                    close("anomaly")
+                    ended = True
+                    break
+                truth = env.truth()
+                if task.subtask_progress(subtask, truth, env.state(), vocab) >= COMPLETE:
+                    close("completed")
+                    ended = True
+                    break
+        if not ended:
+            close("timeout")
+    if attempt is not None:
+        close("timeout")
+
+    anomaly = np.zeros(frame, dtype=bool)
+    for s in segments:
+        if s.anomaly:
+            anomaly[s.start:s.end] = True
+    return EpisodeResult(
+        scenario=scenario, seed=int(seed), success=env.truth().task_success, steps=frame, subtasks=labels,
+        subtask_index=np.array([all_texts.index(t) for t in labels], dtype=np.int64), anomaly=anomaly,
+        faults=fault_labels, segments=segments,
+        states=np.asarray(states, dtype=np.float32).reshape(-1, 14),
+        actions=np.asarray(actions, dtype=np.float32).reshape(-1, 14), push_frame=push_frame)
+
+
+def _moved(subtask: str, vocab: Vocabulary, truth: PrivilegedTruth) -> tuple[str, ...]:
+    """Objects a subtask may lift (for the drop fault's height check)."""
+    base = vocab.base_of(subtask)
+    return CUPS if base.object == "cup" else (base.object,)

@@ -1,0 +1,504 @@
+"""The scripted expert: turns a subtask into the next H joint targets by differential IK (mink).
+
+``ExpertPlanner.plan_chunk`` is stateless: it reads the phase of the subtask off the observation alone (proprio
+state + privileged object poses) — approaching, grasping, carrying, placing, releasing, withdrawing — and plans
+from there, so it can be called at any chunk boundary, after a preemption, a fault or a push. The scripted
+Cerebellum and the episode runner both call it chunk after chunk with fresh observations.
+
+Grasps: a cup is taken whole, top-down, across its body; a bowl by its vertical lip (one finger inside, one
+outside) at the side where the gripper's closing axis is radial to the bowl; a fallen cup across its body from
+above, then lifted and turned about the closing axis until it stands, set down and released. The arm is the one
+named by an arm-explicit subtask, else chosen by reachability (``task.subtask_arm``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mink
+import mujoco
+import numpy as np
+
+from robot_agent.robot import PrivilegedTruth
+from robot_agent.twin import kinematics, scene, task
+from robot_agent.twin.geometry import REACH_MAX, REACH_MIN, base_xy
+from robot_agent.twin.tableware import CUPS, PLATE, SHAPES, Shell
+from trisystem.vocabulary import Subtask, Vocabulary
+
+OPEN = 1.0
+CLOSED = 0.0
+HELD_MAX_OPENING = 0.9  # a gripper opened less than this, with the object between the fingers, holds it
+CARRY_CLEARANCE = 0.13  # carried object's bottom at least this high (m) above the table
+FINGERTIP_BELOW_SITE = 0.024  # fingertips reach this far past the grasp site along the approach axis
+IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
+IDLE_RISE = 0.012  # m per control step
+PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
+MISS_CUP = 0.075  # missed-grasp shift for a cup (m): beyond the finger pads' half width plus the cup radius
+MISS_BOWL = 0.055  # missed-grasp shift for a bowl (m): outward, both fingers outside the lip
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Speeds and timings of the scripted motions."""
+
+    speed: float = 0.22  # m/s for free moves
+    slow_speed: float = 0.08  # m/s near objects (descend, place)
+    turn_speed: float = 1.2  # rad/s of gripper reorientation
+    close_steps: int = 8  # control steps to close the gripper
+    settle_steps: int = 4
+    open_steps: int = 6
+    home_speed: float = 1.2  # rad/s joint-space return to home
+    ik_iterations: int = 2
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A Cartesian target for the active arm's grasp site, the gripper command, and the move's length."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    gripper: float
+    steps: int
+    phase: str
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A chunk of joint targets (H, 14) with the phase label of each step."""
+
+    actions: np.ndarray
+    phases: tuple[str, ...]
+    arm: str
+
+
+def _top_down(yaw: float) -> np.ndarray:
+    """Gripper pointing down, its closing (y) axis horizontal at heading ``yaw``."""
+    x = np.array([0.0, 0.0, -1.0])
+    y = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(q, axis / (np.linalg.norm(axis) + 1e-12), angle)
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, q)
+    return r.reshape(3, 3)
+
+
+def _rot_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector ``a`` to ``b``."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-9:
+        return np.eye(3)
+    return _axis_angle(axis, math.atan2(s, c))
+
+
+def _angle_between(ra: np.ndarray, rb: np.ndarray) -> float:
+    return float(math.acos(np.clip((np.trace(ra.T @ rb) - 1) / 2, -1.0, 1.0)))
+
+
+def _quat(r: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, r.reshape(9))
+    return q
+
+
+def _obj(truth: PrivilegedTruth, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(position, rotation matrix) of an object's body frame."""
+    p = truth.pose(name)
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(p.quaternion, dtype=float))
+    return np.asarray(p.position, dtype=float), r.reshape(3, 3)
+
+
+class ExpertPlanner:
+    """Plans joint-target chunks for a subtask from an observation (stateless between calls)."""
+
+    def __init__(self, config: ExpertConfig | None = None, vocab: Vocabulary | None = None) -> None:
+        from trisystem import vocabulary
+
+        self.config = config or ExpertConfig()
+        self.vocab = vocab or vocabulary.load()
+        self.model = kinematics.arms_model()
+        self.idx = scene.Indices.of(self.model)
+        self.data = mujoco.MjData(self.model)
+        self.configuration = mink.Configuration(self.model)
+        self.frame_tasks = {arm: mink.FrameTask(f"{arm}_grasp", "site", position_cost=1.0, orientation_cost=0.3,
+                                                lm_damping=1e-3) for arm in scene.ARMS}
+        self.posture = mink.PostureTask(self.model, cost=1e-3)
+        self.limits = [mink.ConfigurationLimit(self.model)]
+        self.dt = 1.0 / scene.CONTROL_HZ
+        self.home = scene.HOME.copy()
+
+    # ---- public API ----------------------------------------------------------------------------------------
+    def plan_chunk(self, state: np.ndarray, truth: PrivilegedTruth, subtask: str, horizon: int = 50,
+                   miss_grasp: bool = False) -> np.ndarray:
+        """The next ``horizon`` joint targets (H, 14) float32 for ``subtask`` from this observation.
+
+        ``miss_grasp`` moves the grasp point beside the object (the missed-grasp fault). ``ValueError`` for a
+        bad state or horizon, ``KeyError`` for a subtask outside the vocabulary.
+        """
+        return self.plan(state, truth, subtask, horizon, miss_grasp).actions
+
+    def plan(self, state: np.ndarray, truth: PrivilegedTruth, subtask: str, horizon: int = 50,
+             miss_grasp: bool = False) -> Plan:
+        """Like ``plan_chunk`` but also returns each step's phase label and the arm used."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (14,) or not np.isfinite(state).all():
+            raise ValueError(f"state must be a finite (14,) vector, got shape {state.shape}")
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        horizon = int(horizon)
+        if subtask == self.vocab.terminal:
+            return self._go_home(state, None, horizon, "done")
+        sub = self.vocab.get(subtask)
+        base = self.vocab.base_of(subtask)
+        arm = task.subtask_arm(sub, truth, state)
+        frames = kinematics.grasp_frames(state)
+        if base.recovery:
+            wps = self._right_cup(truth, frames[arm], arm)
+        else:
+            wps = self._pick_place(sub, base, truth, frames[arm], arm, miss_grasp)
+        if wps is None:
+            return self._go_home(state, arm, horizon, "withdraw")
+        return self._execute(state, arm, wps, horizon)
+
+    # ---- pick and place ------------------------------------------------------------------------------------
+    def _roles(self, sub: Subtask, base: Subtask, truth: PrivilegedTruth, arm: str) -> tuple[str, str]:
+        if base.object == "cup":
+            lifted = [c for c in CUPS if _obj(truth, c)[0][2] > 0.02 and not task.cup_in_cup(truth)]
+            if lifted:
+                other = CUPS[1 - CUPS.index(lifted[0])]
+                return lifted[0], other
+            return task.cup_roles(truth, arm=arm, side=sub.side)
+        return base.object, "plate" if base.object == "large_bowl" else "large_bowl"
+
+    def _grasp_pose(self, name: str, pos: np.ndarray, rot: np.ndarray, arm: str, miss: bool = False,
+                    current: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Grasp site target (world) and orientation for an upright object; ``miss`` puts it beside the object
+        (a cup: behind it, clear of the 6 cm wide finger pads; a bowl: outside its lip)."""
+        shape = SHAPES[name]
+        assert isinstance(shape, Shell)
+        b = base_xy(arm)
+        if name in CUPS:
+            heading = math.atan2(pos[1] - b[1], pos[0] - b[0])
+            target = pos + rot @ np.array([0, 0, shape.height - 0.022])
+            if miss:
+                target = target - MISS_CUP * np.array([math.cos(heading), math.sin(heading), 0.0])
+            return target, _top_down(heading + math.pi / 2)
+        lip_r = shape.top_radius - shape.wall / 2
+        tip_z = shape.height - shape.lip + 0.002
+        candidates = []
+        for sign in (1.0, -1.0):
+            heading = math.atan2(pos[1] - b[1], pos[0] - b[0])
+            for _ in range(3):
+                u = np.array([math.cos(heading + sign * math.pi / 2), math.sin(heading + sign * math.pi / 2), 0])
+                p = pos + lip_r * u
+                heading = math.atan2(p[1] - b[1], p[0] - b[0])
+            d = float(np.linalg.norm(p[:2] - b))
+            candidates.append((min(REACH_MAX - d, d - REACH_MIN), p, heading))
+        # either side of the bowl well inside the reach: take the one nearer the gripper, so that replanning
+        # from a new observation keeps going to the same side
+        comfortable = [c for c in candidates if c[0] > 0.04]
+        if current is not None and len(comfortable) == 2:
+            best = min(comfortable, key=lambda c: float(np.linalg.norm(c[1][:2] - current[:2])))
+        else:
+            best = max(candidates, key=lambda c: c[0])
+        _, p, heading = best
+        target = np.array([p[0], p[1], pos[2] + tip_z + FINGERTIP_BELOW_SITE])
+        if miss:
+            out = np.array([p[0] - pos[0], p[1] - pos[1], 0.0])
+            target = target + MISS_BOWL * out / np.linalg.norm(out)
+        return target, _top_down(heading + math.pi / 2)
+
+    def _held(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame) -> bool:
+        """The object is between the fingers of a (partly) closed gripper."""
+        if g.gripper > HELD_MAX_OPENING:
+            return False
+        return self._between_fingers(name, truth, g)
+
+    def _between_fingers(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame) -> bool:
+        pos, rot = _obj(truth, name)
+        local = rot.T @ (g.position - pos)
+        shape = SHAPES[name]
+        assert isinstance(shape, Shell)
+        radial = math.hypot(local[0], local[1])
+        if name in CUPS:
+            return radial < 0.018 and 0.015 < local[2] < shape.height + 0.01
+        lip_r = shape.top_radius - shape.wall / 2
+        return abs(radial - lip_r) < 0.014 and shape.height - 0.02 < local[2] < shape.height + 0.035
+
+    def _place_height(self, name: str, target: str, truth: PrivilegedTruth) -> float:
+        """World z for the carried object's bottom at release."""
+        tz = _obj(truth, target)[0][2]
+        if target == "plate":
+            return tz + PLATE.thickness + 0.006
+        if target == "large_bowl":
+            return tz + task.NEST_SMALL + 0.008
+        return tz + task.NEST_CUP + 0.012
+
+    def _pick_place(self, sub: Subtask, base: Subtask, truth: PrivilegedTruth, g: kinematics.GraspFrame, arm: str,
+                    miss: bool) -> list[Waypoint] | None:
+        cfg = self.config
+        name, target = self._roles(sub, base, truth, arm)
+        pos, rot = _obj(truth, name)
+        done = task.subtask_succeeded(base.text, truth, self.vocab)
+        wps: list[Waypoint] = []
+        if done:
+            if self._between_fingers(name, truth, g) or np.linalg.norm(g.position - pos) < 0.12:
+                wps += self._release_and_lift(g)
+                return wps
+            return None
+        held = self._held(name, truth, g)
+        if not held:
+            gp, gr = self._grasp_pose(name, pos, rot, arm, miss, current=g.position)
+            wps += self._approach(g, gp, gr)
+            wps.append(Waypoint(gp, gr, CLOSED, cfg.close_steps, "grasp"))
+            wps.append(Waypoint(gp, gr, CLOSED, cfg.settle_steps, "grasp"))
+            ee_to_bottom = gp[2] - pos[2]
+            cur_pos, cur_rot, obj_xy_offset = gp, gr, pos[:2] - gp[:2]
+        else:
+            ee_to_bottom = g.position[2] - pos[2]
+            cur_pos, cur_rot, obj_xy_offset = g.position, g.rotation, pos[:2] - g.position[:2]
+            wps.append(Waypoint(cur_pos, cur_rot, CLOSED, 2, "grasp"))
+        tpos = _obj(truth, target)[0]
+        carry_z = CARRY_CLEARANCE + ee_to_bottom
+        above = np.array([tpos[0] - obj_xy_offset[0], tpos[1] - obj_xy_offset[1], carry_z])
+        place_z = self._place_height(name, target, truth) + ee_to_bottom
+        xy_err = np.linalg.norm(cur_pos[:2] - above[:2])
+        if xy_err > 0.01 or cur_pos[2] > place_z + 0.02:
+            if xy_err > 0.01 and cur_pos[2] < carry_z - 0.01:
+                lift = np.array([cur_pos[0], cur_pos[1], carry_z])
+                wps.append(self._move(cur_pos, cur_rot, lift, cur_rot, CLOSED, "lift", slow=True))
+                cur_pos = lift
+            if xy_err > 0.01:
+                wps.append(self._move(cur_pos, cur_rot, above, cur_rot, CLOSED, "carry"))
+                cur_pos = above
+            place = np.array([above[0], above[1], place_z])
+            wps.append(self._move(cur_pos, cur_rot, place, cur_rot, CLOSED, "place", slow=True))
+            wps.append(Waypoint(place, cur_rot, CLOSED, 2, "place"))
+            cur_pos = place
+        wps.append(Waypoint(cur_pos, cur_rot, OPEN, cfg.open_steps, "release"))
+        up = cur_pos + np.array([0, 0, 0.08])
+        wps.append(self._move(cur_pos, cur_rot, up, cur_rot, OPEN, "withdraw", slow=True))
+        return wps
+
+    def _release_and_lift(self, g: kinematics.GraspFrame) -> list[Waypoint]:
+        back = g.position - 0.06 * g.rotation[:, 0]  # withdraw along the approach axis
+        return [Waypoint(g.position, g.rotation, OPEN, self.config.open_steps, "release"),
+                self._move(g.position, g.rotation, back, g.rotation, OPEN, "withdraw", slow=True)]
+
+    def _approach(self, g: kinematics.GraspFrame, gp: np.ndarray, gr: np.ndarray) -> list[Waypoint]:
+        """Open, rise if low and far, go above the grasp point, descend onto it."""
+        wps = []
+        pre = gp + np.array([0, 0, 0.09])
+        cur, cur_r = g.position, g.rotation
+        near_column = np.linalg.norm(cur[:2] - gp[:2]) < 0.012 and gp[2] - 0.005 <= cur[2] <= pre[2] + 0.01
+        if near_column and _angle_between(cur_r, gr) < 0.15:
+            wps.append(self._move(cur, cur_r, gp, gr, OPEN, "approach", slow=True))
+            return wps
+        if g.gripper < 0.95:
+            wps.append(Waypoint(cur, cur_r, OPEN, self.config.open_steps, "approach"))
+        if cur[2] < pre[2] - 0.02 and np.linalg.norm(cur[:2] - gp[:2]) > 0.03:
+            up = np.array([cur[0], cur[1], pre[2]])
+            wps.append(self._move(cur, cur_r, up, cur_r, OPEN, "approach", slow=True))
+            cur = up
+        wps.append(self._move(cur, cur_r, pre, gr, OPEN, "approach"))
+        wps.append(self._move(pre, gr, gp, gr, OPEN, "approach", slow=True))
+        return wps
+
+    # ---- righting the fallen cup ---------------------------------------------------------------------------
+    def _right_cup(self, truth: PrivilegedTruth, g: kinematics.GraspFrame, arm: str) -> list[Waypoint] | None:
+        cfg = self.config
+        tilted = [c for c in CUPS if task.tilt_of(truth.pose(c).quaternion) > task.UPRIGHT_TILT]
+        if not tilted:
+            near = [c for c in CUPS if self._between_fingers(c, truth, g)]
+            if near:
+                return self._release_and_lift(g)
+            return None
+        cup = tilted[0]
+        pos, rot = _obj(truth, cup)
+        up = rot[:, 2]
+        held = self._held(cup, truth, g)
+        wps: list[Waypoint] = []
+        if not held:
+            along = 0.045
+            centre = pos + along * up
+            axis_h = np.array([up[0], up[1], 0.0])
+            axis_h /= np.linalg.norm(axis_h) + 1e-9
+            yaw = math.atan2(axis_h[1], axis_h[0]) + math.pi / 2  # closing axis across the cup
+            # pick the yaw (of the two opposite ones) closer to the arm's natural one
+            b = base_xy(arm)
+            heading = math.atan2(centre[1] - b[1], centre[0] - b[0]) + math.pi / 2
+            if math.cos(yaw - heading) < 0:
+                yaw += math.pi
+            gr = _top_down(yaw)
+            gz = max(centre[2], 0.0) + 0.008
+            gp = np.array([centre[0], centre[1], max(gz, 0.006 + FINGERTIP_BELOW_SITE)])
+            wps += self._approach(g, gp, gr)
+            wps.append(Waypoint(gp, gr, CLOSED, cfg.close_steps, "grasp"))
+            wps.append(Waypoint(gp, gr, CLOSED, cfg.settle_steps, "grasp"))
+            cur, cur_r = gp, gr
+            site_along = along
+        else:
+            cur, cur_r = g.position, g.rotation
+            site_along = float(np.dot(g.position - pos, up))
+        # lift high enough that the turned cup clears the table, then turn it upright about the closing axis
+        turn = _rot_between(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
+        final_r = turn @ cur_r
+        safe_z = max(cur[2], site_along + 0.05)
+        if cur[2] < safe_z - 0.005:
+            lifted = np.array([cur[0], cur[1], safe_z])
+            wps.append(self._move(cur, cur_r, lifted, cur_r, CLOSED, "lift", slow=True))
+            cur = lifted
+        wps.append(self._move(cur, cur_r, cur, final_r, CLOSED, "turn"))
+        down = np.array([cur[0], cur[1], site_along + 0.01])
+        wps.append(self._move(cur, final_r, down, final_r, CLOSED, "place", slow=True))
+        wps.append(Waypoint(down, final_r, OPEN, cfg.open_steps, "release"))
+        back = down - 0.07 * final_r[:, 0]
+        wps.append(self._move(down, final_r, back, final_r, OPEN, "withdraw", slow=True))
+        return wps
+
+    # ---- trajectory generation -----------------------------------------------------------------------------
+    def _move(self, p0: np.ndarray, r0: np.ndarray, p1: np.ndarray, r1: np.ndarray, grip: float, phase: str,
+              slow: bool = False) -> Waypoint:
+        cfg = self.config
+        dist = float(np.linalg.norm(p1 - p0))
+        ang = _angle_between(r0, r1)
+        t = max(dist / (cfg.slow_speed if slow else cfg.speed), ang / cfg.turn_speed, 0.15)
+        return Waypoint(np.asarray(p1, dtype=float), np.asarray(r1, dtype=float), grip,
+                        max(1, int(math.ceil(t * scene.CONTROL_HZ))), phase)
+
+    def _ik_step(self, arm: str, q: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        cfg = self.configuration
+        cfg.update(q)
+        ft = self.frame_tasks[arm]
+        ft.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(_quat(rot)), pos))
+        self.posture.set_target(q)
+        keep = np.ones(self.model.nv, dtype=bool)
+        keep[self.idx.arm_dof[arm]] = False
+        for _ in range(self.config.ik_iterations):
+            v = mink.solve_ik(cfg, [ft, self.posture], self.dt, "daqp", damping=1e-3, limits=self.limits)
+            v[keep] = 0.0
+            cfg.integrate_inplace(v, self.dt)
+        return cfg.q.copy()
+
+    def _qpos_from_state(self, state: np.ndarray) -> np.ndarray:
+        q = np.zeros(self.model.nq)
+        kinematics.set_state(self.model, self.data, self.idx, state)
+        q[:] = self.data.qpos
+        return q
+
+    def _action(self, q: np.ndarray, grips: dict[str, float]) -> np.ndarray:
+        a = np.empty(14)
+        for k, arm in enumerate(scene.ARMS):
+            a[7 * k:7 * k + 6] = q[self.idx.arm_qpos[arm]]
+            a[7 * k + 6] = grips[arm]
+        return a
+
+    def _arm_frame(self, q: np.ndarray, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        self.data.qpos[:] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        s = self.data.site(f"{arm}_grasp")
+        return s.xpos.copy(), s.xmat.reshape(3, 3).copy()
+
+    def _idle_arm_step(self, q: np.ndarray, arm: str, holding: bool) -> np.ndarray:
+        """One step of an arm not in use. An arm holding something (its subtask was interrupted) carries it to a
+        parking spot on its own side, out of the other arm's way, and holds it there; an empty arm rises straight
+        up to a safe height (so it sweeps over, not through, the tableware) and then returns home in joint space."""
+        if holding:
+            pos, rot = self._arm_frame(q, arm)
+            goal = np.array([PARK[arm][0], PARK[arm][1], max(pos[2], PARK[arm][2])])
+            delta = goal - pos
+            dist = float(np.linalg.norm(delta))
+            if dist < 0.003:
+                return q
+            return self._ik_step(arm, q, pos + delta * min(1.0, IDLE_RISE / dist), rot)
+        k = scene.ARMS.index(arm)
+        adr = self.idx.arm_qpos[arm]
+        err = self.home[7 * k:7 * k + 6] - q[adr]
+        if np.abs(err).max() > 0.05:
+            pos, rot = self._arm_frame(q, arm)
+            if pos[2] < IDLE_SAFE_Z - 0.005:
+                target = pos + np.array([0.0, 0.0, min(IDLE_RISE, IDLE_SAFE_Z - pos[2])])
+                return self._ik_step(arm, q, target, rot)
+        q = q.copy()
+        q[adr] += np.clip(err, -self.config.home_speed * self.dt, self.config.home_speed * self.dt)
+        return q
+
+    def _holding(self, state: np.ndarray) -> dict[str, bool]:
+        """Arms whose gripper is closed on something (neither open nor shut on nothing)."""
+        return {a: 0.05 < float(state[7 * k + 6]) < HELD_MAX_OPENING for k, a in enumerate(scene.ARMS)}
+
+    def _execute(self, state: np.ndarray, arm: str, wps: list[Waypoint], horizon: int) -> Plan:
+        q = self._qpos_from_state(state)
+        other = scene.ARMS[1 - scene.ARMS.index(arm)]
+        holding = self._holding(state)
+        grips = {a: float(state[7 * k + 6]) for k, a in enumerate(scene.ARMS)}
+        grips[other] = CLOSED if holding[other] else OPEN
+        frames = kinematics.grasp_frames(state)
+        pos, rot = frames[arm].position, frames[arm].rotation
+        actions, phases = [], []
+        g_prev = grips[arm]
+        if wps and wps[0].gripper == CLOSED and g_prev < HELD_MAX_OPENING:
+            g_prev = CLOSED  # keep squeezing what is held: easing off even briefly lets a bowl lip slip
+        for wp in wps:
+            r0, r1 = _quat(rot), _quat(wp.rotation)
+            for i in range(wp.steps):
+                s = (i + 1) / wp.steps
+                s = s * s * (3 - 2 * s)  # smoothstep: no jerk at waypoints
+                p = pos + s * (wp.position - pos)
+                rq = _slerp(r0, r1, s)
+                q = self._ik_step(arm, q, p, rq)
+                q = self._idle_arm_step(q, other, holding[other])
+                grips[arm] = g_prev + s * (wp.gripper - g_prev)
+                actions.append(self._action(q, grips))
+                phases.append(wp.phase)
+                if len(actions) >= horizon:
+                    return Plan(np.asarray(actions, dtype=np.float32), tuple(phases), arm)
+            pos, rot, g_prev = wp.position, wp.rotation, wp.gripper
+        # the script is done: withdraw to home for the rest of the chunk
+        holding[arm] = False
+        rest = self._go_home_from(q, grips, holding, horizon - len(actions))
+        actions += rest
+        phases += ["withdraw"] * len(rest)
+        return Plan(np.asarray(actions, dtype=np.float32), tuple(phases), arm)
+
+    def _go_home_from(self, q: np.ndarray, grips: dict[str, float], holding: dict[str, bool],
+                      n: int) -> list[np.ndarray]:
+        out = []
+        grips = {a: CLOSED if holding[a] else OPEN for a in grips}
+        for _ in range(n):
+            for a in scene.ARMS:
+                q = self._idle_arm_step(q, a, holding[a])
+            out.append(self._action(q, grips))
+        return out
+
+    def _go_home(self, state: np.ndarray, arm: str | None, horizon: int, phase: str) -> Plan:
+        q = self._qpos_from_state(state)
+        grips = {a: float(state[7 * k + 6]) for k, a in enumerate(scene.ARMS)}
+        holding = self._holding(state)
+        if arm is not None:
+            holding[arm] = False  # the subtask is done with this arm: let go
+        acts = self._go_home_from(q, grips, holding, horizon)
+        return Plan(np.asarray(acts, dtype=np.float32), (phase,) * horizon, arm or "")
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    """Rotation matrix interpolated between quaternions ``q0`` and ``q1``."""
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+    else:
+        th = math.acos(d)
+        q = (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+    q /= np.linalg.norm(q)
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, q)
+    return r.reshape(3, 3)
+

@@ -1,0 +1,45 @@
+"""Faults the scripted expert can inject so recordings hold anomalous and noisy segments.
+
+Anomalies (the segment ends in an accident; the Critic should answer ``<aci>``): a missed grasp (the gripper closes
+beside the object) and a drop (the gripper opens while lifting). Noise (the segment still succeeds): hesitation
+pauses and joint jitter. *Fallen*'s push is not an expert fault but is labelled the same way ("push").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FAULT_KINDS = ("missed_grasp", "drop", "hesitation", "jitter")
+# "knocked_over": a cup the robot itself tipped over (not injected; labelled when it happens)
+ANOMALY_KINDS = ("missed_grasp", "drop", "push", "knocked_over")
+NO_FAULT = ""
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """``rate``: probability that a subtask's first attempt gets a fault; ``kinds``: which faults may occur."""
+
+    rate: float = 0.3
+    kinds: tuple[str, ...] = FAULT_KINDS
+    jitter_std: float = 0.006  # rad, on the arm joints
+    hesitation_frames: tuple[int, int] = (10, 30)
+    missed_grasp_offset: float = 0.06  # m, beside the object
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.rate <= 1.0:
+            raise ValueError(f"fault rate must be in [0, 1], got {self.rate}")
+        unknown = [k for k in self.kinds if k not in FAULT_KINDS]
+        if unknown:
+            raise ValueError(f"unknown fault kinds {unknown}; known: {FAULT_KINDS}")
+
+
+def draw_fault(config: FaultConfig | None, rng: np.random.Generator, grasp_possible: bool) -> str:
+    """The fault for a subtask's first attempt ("" for none). Grasp faults need an object not yet held."""
+    if config is None or not config.kinds or rng.uniform() >= config.rate:
+        return NO_FAULT
+    kinds = [k for k in config.kinds if grasp_possible or k not in ("missed_grasp", "drop")]
+    if not kinds:
+        return NO_FAULT
+    return str(kinds[int(rng.integers(0, len(kinds)))])

@@ -1,0 +1,83 @@
+"""The twin behind the agent's ``Robot`` interface, safe to observe from a capture thread while another thread
+applies actions."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from robot_agent.robot import Robot, RobotObservation
+from robot_agent.twin.env import TablewareEnv, TwinConfig, validate_action
+
+HOME_SPEED_FRACTION = 0.25  # reset_to_home moves at this fraction of the spec's max joint speed
+HOME_TOLERANCE = 1e-3
+
+
+class TwinRobot(Robot):
+    """A ``TablewareEnv`` as a robot: ``apply_action`` advances the simulation by one control period.
+
+    One lock serialises every access to the simulation, so ``observe`` (rendering included) from a capture
+    thread never sees a half-stepped state.
+    """
+
+    def __init__(self, config: TwinConfig | None = None, scenario: str = "ordered", seed: int = 0) -> None:
+        self._lock = threading.Lock()
+        self.env = TablewareEnv(config)
+        self.spec = self.env.spec
+        self._closed = False
+        self.env.reset(scenario, seed)
+        self._command = self.env.state().astype(np.float64)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("the twin robot is closed")
+
+    def observe(self) -> RobotObservation:
+        """Camera frames, proprio state and (twin only) privileged truth."""
+        with self._lock:
+            self._check_open()
+            return self.env.observe()
+
+    def apply_action(self, action: np.ndarray) -> None:
+        """Command one joint-position target (14,) and advance one control period; ``ValueError`` (nothing
+        changes) for a wrong shape, NaN or inf."""
+        a = validate_action(action, self.spec)
+        with self._lock:
+            self._check_open()
+            self.env.step(a)
+            self._command = np.clip(a, self.spec.lower, self.spec.upper)
+
+    def reset_to_home(self) -> None:
+        """Move smoothly (bounded joint speed, linear in joint space) back to ``spec.home``."""
+        with self._lock:
+            self._check_open()
+            step = self.spec.max_speed * HOME_SPEED_FRACTION / self.spec.control_hz
+            current = self.env.state().astype(np.float64)
+            while True:
+                err = self.spec.home - current
+                if np.abs(err).max() <= HOME_TOLERANCE:
+                    break
+                current = current + np.clip(err, -step, step)
+                self.env.step(current)
+            self._command = current
+
+    def start_episode(self, scenario: str, seed: int) -> None:
+        """Lay out ``scenario``'s layout for ``seed`` with the arms at home."""
+        with self._lock:
+            self._check_open()
+            self.env.reset(scenario, seed)
+            self._command = self.env.state().astype(np.float64)
+
+    @property
+    def last_command(self) -> np.ndarray:
+        """The last joint-position target applied."""
+        with self._lock:
+            return self._command.copy()
+
+    def close(self) -> None:
+        """Free the renderer; later calls raise ``RuntimeError``."""
+        with self._lock:
+            if not self._closed:
+                self.env.close()
+                self._closed = True

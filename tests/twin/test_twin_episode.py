@@ -1,0 +1,86 @@
+"""Episodes with the Fallen push and with injected faults: detected, labelled, recovered."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robot_agent.twin.env import TablewareEnv
+from robot_agent.twin.episode import EpisodeConfig, StepRecord, run_expert_episode
+from robot_agent.twin.faults import FaultConfig
+from trisystem.vocabulary import Vocabulary
+
+
+def _check_labels(result, vocab: Vocabulary) -> None:
+    n = result.steps
+    assert len(result.subtasks) == n == len(result.faults) == result.anomaly.shape[0] == result.states.shape[0]
+    assert [vocab.all_texts[i] for i in result.subtask_index] == result.subtasks
+    covered = np.zeros(n, dtype=int)
+    for s in result.segments:
+        covered[s.start:s.end] += 1
+        assert set(result.subtasks[s.start:s.end]) == {s.subtask}
+        assert result.anomaly[s.start:s.end].all() == s.anomaly
+    assert (covered == 1).all()
+
+
+def test_fallen_push_is_detected_and_recovered(env: TablewareEnv, vocab: Vocabulary) -> None:
+    # seed 0 is pushed during the second subtask and righted by frame ~490
+    result = run_expert_episode(env, "fallen", 0, vocab=vocab, config=EpisodeConfig(max_steps=540))
+    _check_labels(result, vocab)
+    assert result.push_frame is not None
+    pushed = [s for s in result.segments if s.fault == "push"]
+    assert pushed and pushed[0].anomaly and pushed[0].start <= result.push_frame < pushed[0].end
+    after = result.segments[result.segments.index(pushed[0]) + 1]
+    assert vocab.get(after.subtask).recovery and after.outcome == "completed"
+    assert result.anomaly[pushed[0].start:pushed[0].end].all() and not result.anomaly[after.start:].any()
+
+
+@pytest.mark.slow
+def test_fallen_episode_succeeds(env: TablewareEnv) -> None:
+    for seed in range(3):
+        result = run_expert_episode(env, "fallen", seed)
+        assert result.success and result.push_frame is not None, seed
+
+
+def test_same_seed_same_episode(env: TablewareEnv) -> None:
+    cfg = EpisodeConfig(max_steps=250)  # seed 2's push comes at frame ~130
+    a = run_expert_episode(env, "fallen", 2, config=cfg)
+    b = run_expert_episode(env, "fallen", 2, config=cfg)
+    assert a.steps == b.steps and a.push_frame == b.push_frame
+    np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_missed_grasp_is_an_anomaly_then_retried(env: TablewareEnv, vocab: Vocabulary) -> None:
+    frames: list[int] = []
+
+    def on_step(r: StepRecord) -> None:
+        frames.append(r.frame_index)
+        assert r.images == {}  # rendering is off in this env
+
+    result = run_expert_episode(env, "ordered", 1, faults=FaultConfig(rate=1.0, kinds=("missed_grasp",)),
+                                on_step=on_step, vocab=vocab, config=EpisodeConfig(max_steps=260))
+    _check_labels(result, vocab)
+    assert frames == list(range(result.steps))
+    first = result.segments[0]
+    assert first.anomaly and first.fault == "missed_grasp"
+    assert result.segments[1].subtask == first.subtask and result.segments[1].outcome == "completed"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["drop", "hesitation", "jitter"])
+def test_other_faults(env: TablewareEnv, vocab: Vocabulary, kind: str) -> None:
+    result = run_expert_episode(env, "ordered", 0, faults=FaultConfig(rate=1.0, kinds=(kind,)), vocab=vocab)
+    _check_labels(result, vocab)
+    assert kind in result.faults
+    if kind == "drop":
+        assert result.segments[0].anomaly and result.segments[0].fault == "drop"
+        assert result.success
+    if kind == "hesitation":
+        assert not result.anomaly.any() and result.success
+
+
+def test_fault_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="rate"):
+        FaultConfig(rate=1.5)
+    with pytest.raises(ValueError, match="unknown fault"):
+        FaultConfig(kinds=("sneeze",))

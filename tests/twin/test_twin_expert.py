@@ -1,0 +1,83 @@
+"""The scripted expert: valid, stateless chunks; solved episodes; an oracle progress the Critic can rely on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robot_agent.twin import task
+from robot_agent.twin.env import TablewareEnv
+from robot_agent.twin.episode import StepRecord, run_expert_episode
+from robot_agent.twin.expert import ExpertPlanner
+from robot_agent.twin.scenarios import SCENARIOS
+from trisystem.progress import N_STAG
+from trisystem.vocabulary import Vocabulary
+
+
+@pytest.fixture(scope="module")
+def planner() -> ExpertPlanner:
+    return ExpertPlanner()
+
+
+def test_plan_chunk_is_valid_and_stateless(env: TablewareEnv, planner: ExpertPlanner, vocab: Vocabulary) -> None:
+    obs = env.reset("scattered", 1)
+    for text in (s.text for s in vocab.subtasks + vocab.arm_explicit):
+        chunk = planner.plan_chunk(obs.state, obs.privileged, text, horizon=50)
+        assert chunk.shape == (50, 14) and chunk.dtype == np.float32 and np.isfinite(chunk).all()
+        assert (chunk >= env.spec.lower - 1e-6).all() and (chunk <= env.spec.upper + 1e-6).all()
+        again = planner.plan_chunk(obs.state, obs.privileged, text, horizon=50)
+        np.testing.assert_array_equal(chunk, again)
+    steps = np.abs(np.diff(chunk, axis=0))
+    assert (steps <= env.spec.max_speed / env.spec.control_hz + 1e-6).all()  # within the safety clamp's speed
+    assert planner.plan_chunk(obs.state, obs.privileged, vocab.terminal, horizon=7).shape == (7, 14)
+
+
+def test_plan_chunk_rejects_bad_input(env: TablewareEnv, planner: ExpertPlanner) -> None:
+    obs = env.reset("ordered", 0)
+    with pytest.raises(ValueError, match="state"):
+        planner.plan_chunk(np.zeros(13), obs.privileged, "pick and place the cup")
+    with pytest.raises(ValueError, match="horizon"):
+        planner.plan_chunk(obs.state, obs.privileged, "pick and place the cup", horizon=0)
+    with pytest.raises(KeyError, match="not in"):
+        planner.plan_chunk(obs.state, obs.privileged, "juggle the plate")
+
+
+def test_ordered_episode_succeeds_with_sound_progress(env: TablewareEnv, planner: ExpertPlanner,
+                                                      vocab: Vocabulary) -> None:
+    records: list[tuple[str, float, bool, np.ndarray]] = []
+
+    def on_step(r: StepRecord) -> None:
+        p = task.subtask_progress(r.subtask, r.truth, r.state, vocab)
+        records.append((r.subtask, p, task.subtask_succeeded(r.subtask, r.truth, vocab), r.state))
+
+    result = run_expert_episode(env, "ordered", 0, on_step=on_step, planner=planner, vocab=vocab)
+    assert result.success and len(records) == result.steps
+    assert [s.outcome for s in result.segments] == ["completed"] * 3
+    assert [s.subtask for s in result.segments] == [s.text for s in vocab.subtasks[:3]]
+    for seg in result.segments:
+        values = np.array([p for _, p, _, _ in records[seg.start:seg.end]])
+        assert (values < 0.95).all()  # completion is only reached at the segment's end (the frame after)
+        # a new maximum at least every N_STAG ticks: stagnation does not fire on a working expert
+        best, since = -1.0, 0
+        for v in values:
+            best, since = (v, 0) if v > best + 1e-6 else (best, since + 1)
+            assert since < N_STAG
+    assert result.subtask_index.shape == (result.steps,) and not result.anomaly.any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_expert_solves_a_few_seeds(env: TablewareEnv, planner: ExpertPlanner, scenario: str) -> None:
+    for seed in range(3):
+        assert run_expert_episode(env, scenario, seed, planner=planner).success, (scenario, seed)
+
+
+@pytest.mark.slow
+def test_arm_explicit_subtasks_are_served_by_the_named_arm(env: TablewareEnv, planner: ExpertPlanner,
+                                                          vocab: Vocabulary) -> None:
+    from robot_agent.twin.episode import EpisodeConfig
+
+    result = run_expert_episode(env, "left_cup", 0, planner=planner, vocab=vocab,
+                                config=EpisodeConfig(arm_explicit=True))
+    assert result.success
+    assert all(vocab.get(s.subtask).arm for s in result.segments)
