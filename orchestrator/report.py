@@ -77,35 +77,24 @@ class HeadVideoWriter:
             log.warning("head video %s incomplete: %s", self.path, self._error)
 
     def _encode(self) -> None:
-        import av  # only the process that writes videos pays for the import
+        from trisystem.video import Mp4Writer  # only the process that writes videos pays for importing av
 
-        container = None
-        stream = None
+        writer: Mp4Writer | None = None
         try:
             while True:
                 frame = self._queue.get()
                 if frame is None:
                     break
-                if container is None:
-                    self.path.parent.mkdir(parents=True, exist_ok=True)
-                    container = av.open(str(self.path), mode="w")
-                    stream = container.add_stream("libx264", rate=round(self.fps))
+                if writer is None:
                     h, w = frame.shape[:2]
-                    stream.width, stream.height = w - w % 2, h - h % 2  # yuv420p needs even sizes
-                    stream.pix_fmt = "yuv420p"
-                    stream.options = {"crf": "23", "preset": "veryfast"}
-                even = frame[: stream.height, : stream.width]
-                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(even), format="rgb24")):
-                    container.mux(packet)
+                    writer = Mp4Writer(self.path, round(self.fps), w, h, crf=23)
+                writer.write(frame)
                 self.frames_written += 1
-            if stream is not None:
-                for packet in stream.encode():
-                    container.mux(packet)
         except Exception as e:  # a broken video must not take the orchestrator down
             self._error = e
         finally:
-            if container is not None:
-                container.close()
+            if writer is not None:
+                writer.close()
 
 
 def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 10.0) -> int:

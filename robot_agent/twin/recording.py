@@ -28,7 +28,6 @@ import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +38,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from trisystem import vocabulary
+from trisystem.video import Mp4Writer, pick_video_codec
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -87,18 +87,6 @@ def subtask_index(text: str, vocab: vocabulary.Vocabulary | None = None) -> int:
         return texts.index(text)
     except ValueError:
         raise ValueError(f"subtask {text!r} is not in the vocabulary") from None
-
-
-def pick_video_codec() -> str:
-    """The best H.264 encoder the installed PyAV wheel carries (``libx264``, else ``h264``), else ``mpeg4``."""
-    for name in ("libx264", "h264", "mpeg4"):
-        if name in av.codecs_available:
-            try:
-                av.codec.Codec(name, "w")
-            except (av.codec.codec.UnknownCodecError, ValueError):
-                continue
-            return name
-    raise RuntimeError("PyAV has no usable video encoder (tried libx264, h264, mpeg4)")
 
 
 @dataclass
@@ -183,42 +171,6 @@ class _ImageStats(_RunningStats):
     def add_image(self, img: np.ndarray) -> None:
         px = img.reshape(-1, 3).astype(np.float64) / 255.0
         self.add(np.stack([px.sum(0), (px**2).sum(0), px.min(0), px.max(0)]), len(px))
-
-
-class _VideoFile:
-    """One open mp4 (one camera, one file index) receiving frames of consecutive episodes."""
-
-    def __init__(self, path: Path, config: DatasetConfig) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.frames = 0
-        self._container = av.open(str(path), mode="w")
-        stream = self._container.add_stream(config.codec, rate=config.fps)
-        stream.width = stream.height = config.image_size
-        stream.pix_fmt = "yuv420p"
-        stream.time_base = Fraction(1, config.fps)
-        stream.codec_context.thread_count = 1  # the machine is shared; one encoder thread per camera suffices
-        if config.codec == "libx264":
-            stream.options = {"crf": str(config.crf), "preset": "veryfast", "g": str(config.gop), "bf": "0"}
-        else:
-            stream.options = {"g": str(config.gop)}
-            stream.codec_context.qscale = 2
-        self._stream = stream
-
-    def write(self, image: np.ndarray) -> None:
-        frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-        frame.pts = self.frames
-        for packet in self._stream.encode(frame):
-            self._container.mux(packet)
-        self.frames += 1
-
-    def size_mb(self) -> float:
-        return self.path.stat().st_size / 2**20 if self.path.exists() else 0.0
-
-    def close(self) -> None:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
 
 
 def _frame_schema(joint_count: int) -> pa.Schema:
@@ -323,7 +275,7 @@ class DatasetWriter:
         self._data_writer: pq.ParquetWriter | None = None
         self._data_path: Path | None = None
         self._data_episodes = 0  # episodes in the open data file
-        self._videos: dict[str, _VideoFile] = {}
+        self._videos: dict[str, Mp4Writer] = {}
         self._video_episodes = 0  # episodes in the open video files
 
     # --- lifecycle -------------------------------------------------------------------------------------------
@@ -546,7 +498,8 @@ class DatasetWriter:
             chunk, file = _chunk_file(self._video_file_n, self.config.chunks_size)
             for cam in self.config.cameras:
                 path = self.root / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=chunk, file_index=file)
-                self._videos[cam] = _VideoFile(path, self.config)
+                self._videos[cam] = Mp4Writer(path, self.config.fps, self.config.image_size, self.config.image_size,
+                                              codec=self.config.codec, crf=self.config.crf, gop=self.config.gop)
 
     def _rotate_if_full(self) -> None:
         if self._data_path is not None and self._data_path.stat().st_size / 2**20 >= self.config.data_files_size_in_mb:

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 
 import av
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from robot_agent.twin.recording import pick_video_codec
+from trisystem.video import Mp4Writer
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -48,32 +47,6 @@ def caption_frame(images: list[np.ndarray], text: str, alert: bool = False) -> n
     canvas.paste(Image.fromarray(tiled), (0, 0))
     ImageDraw.Draw(canvas).text((8, h + 10), text, fill=_ALERT if alert else _TEXT, font=_font(16))
     return np.asarray(canvas)
-
-
-class _Mp4:
-    def __init__(self, path: Path, fps: int, width: int, height: int) -> None:
-        self._container = av.open(str(path), mode="w")
-        codec = pick_video_codec()
-        self._stream = self._container.add_stream(codec, rate=fps)
-        self._stream.width, self._stream.height = width, height
-        self._stream.pix_fmt = "yuv420p"
-        self._stream.time_base = Fraction(1, fps)
-        self._stream.codec_context.thread_count = 1
-        if codec == "libx264":
-            self._stream.options = {"crf": "20", "preset": "veryfast"}
-        self.frames = 0
-
-    def write(self, image: np.ndarray) -> None:
-        frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-        frame.pts = self.frames
-        for packet in self._stream.encode(frame):
-            self._container.mux(packet)
-        self.frames += 1
-
-    def close(self) -> None:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
 
 
 def _decode_head_frames(video: Path, indices: set[int], head_size: int) -> dict[int, np.ndarray]:
@@ -136,7 +109,7 @@ def render_episode(scenario: str, seed: int, out_dir: str | Path, fault_rate: fl
     cams = tuple(env.spec.cameras)
     fps = env.spec.control_hz
     width = size * len(cams)
-    mp4 = _Mp4(video_path, int(fps), width + width % 2, size + CAPTION_HEIGHT)
+    mp4 = Mp4Writer(video_path, int(fps), width + width % 2, size + CAPTION_HEIGHT)
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
 
     def on_step(step) -> None:
