@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup proto test test-slow demo bench lint observe
+.PHONY: setup proto test test-slow demo bench lint observe compose-test
 
 setup: $(STAMP) $(GEN)
 
@@ -36,6 +36,9 @@ demo: setup
 
 bench: setup
 	$(TRISYSTEM) bench --json bench/results/latest.json
+
+compose-test: setup
+	bash scripts/compose-test.sh
 
 observe: setup
 	bash scripts/observe.sh

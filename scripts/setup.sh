@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 
 need_apt=()
 # prometheus (server + promtool) and chromium back the observability and browser tests.
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 prometheus chromium; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libopengl0 libgl1 prometheus chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
