@@ -44,10 +44,10 @@ def test_config_from_args(tmp_path: Path) -> None:
     cli.register(parser, "orchestrator")
     thresholds = tmp_path / "t.json"
     thresholds.write_text(json.dumps({"tau_succ": {"pick and place the cup": -0.08}, "n_stag": {"x": 90}}))
-    args = parser.parse_args(["--brain", "10.0.0.1:1", "--n-stag", "60", "--tau-succ", "-0.05", "--time-limit",
+    args = parser.parse_args(["--brain", "gpu-box:8711", "--n-stag", "60", "--tau-succ", "-0.05", "--time-limit",
                               "99", "--thresholds", str(thresholds)])
     config = cli.config_from_args(args)
-    assert config.endpoints.brain == "10.0.0.1:1"
+    assert config.endpoints.brain == "gpu-box:8711"
     assert config.scheduler.n_stag == 60 and config.scheduler.tau_succ == -0.05
     assert config.scheduler.tau_for("pick and place the cup") == -0.08
     assert config.scheduler.n_stag_for("x") == 90
