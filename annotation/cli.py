@@ -28,9 +28,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     ev.add_argument("--json", type=Path, required=True, help="where to write the figures")
     ev.add_argument("--tolerance", type=int, default=15, help="boundary tolerance in frames")
     tr = sub.add_parser("train", help="train the twin retrieval model on ground-truth labelled episodes")
-    tr.add_argument("--data", type=Path, required=True)
+    tr.add_argument("--data", type=Path, required=True, action="append", help="a dataset (repeat for several)")
     tr.add_argument("--out", type=Path, default=DEFAULT_MODEL)
-    tr.add_argument("--epochs", type=int, default=6)
+    tr.add_argument("--epochs", type=int, default=8)
     tr.add_argument("--seed", type=int, default=0)
     parser.set_defaults(func=_main)
 
@@ -76,9 +76,8 @@ def _train(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     config = DualEncoderConfig(epochs=args.epochs, seed=args.seed)
     rng = np.random.default_rng(args.seed)
-    ds = LeRobotDataset(args.data)
     samples = []
-    for ep in ds:
+    for ds, ep in ((d, e) for d in map(LeRobotDataset, args.data) for e in d):
         labels = [_base(x) for x in ep.subtask()]
         frames = [t for t, x in enumerate(labels) if x]
         pick = set(rng.choice(frames, size=min(config.frames_per_episode, len(frames)), replace=False).tolist())

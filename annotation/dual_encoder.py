@@ -29,13 +29,13 @@ CONFIG = "config.json"
 class DualEncoderConfig:
     """Model and training settings of the twin retrieval model."""
 
-    view_size: int = 48  # each camera is resized to view_size x view_size before tiling
+    view_size: int = 96  # each camera is resized to view_size x view_size before tiling
     channels: tuple[int, ...] = (16, 32, 64, 64)
     embed_dim: int = 64
-    epochs: int = 6
+    epochs: int = 8
     batch_size: int = 64
     lr: float = 3e-3
-    frames_per_episode: int = 80  # frames sampled per training episode
+    frames_per_episode: int = 240  # frames sampled per training episode
     seed: int = 0
 
 

@@ -21,6 +21,8 @@ class PipelineConfig:
 
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     samples_per_interval: int = 3  # frames scored per interval between keyframes, spread evenly inside it
+    refine_window: int = 30  # frames either side of a boundary searched by the refinement (0: off)
+    refine_stride: int = 3  # frames between the scored frames in that search
 
 
 @dataclass
@@ -68,7 +70,38 @@ def annotate_states(states: np.ndarray, frames_at: FramesAt, backend: RetrievalB
     for p in picks:
         labels.append(texts[int(scores[row:row + len(p)].mean(axis=0).argmax())])
         row += len(p)
-    return EpisodeAnnotation(n, candidates, starts, labels, merge_labels(starts, labels, n))
+    segments = merge_labels(starts, labels, n)
+    if config.refine_window > 0:
+        segments = refine_boundaries(segments, frames_at, backend, texts, config.refine_window, config.refine_stride)
+    return EpisodeAnnotation(n, candidates, starts, labels, segments)
+
+
+def refine_boundaries(segments: list[Segment], frames_at: FramesAt, backend: RetrievalBackend,
+                      texts: Sequence[str], window: int, stride: int) -> list[Segment]:
+    """Move each boundary between labels A and B to the split of its neighbourhood that best separates frames
+    retrieved as A (before) from frames retrieved as B (after).
+
+    A keyframe marks where the motion changes, which is often a little before or after where one subtask hands
+    over to the next (a release, then a retreat that still belongs to the old subtask); the minimum gap keeps the
+    proposal from offering the exact frame. The search stays inside the two segments' interiors.
+    """
+    out = list(segments)
+    for i in range(1, len(out)):
+        a, b = out[i - 1], out[i]
+        lo = max(a.start + 1, b.start - window)
+        hi = min(b.end - 1, b.start + window)
+        ts = list(range(lo, hi + 1, stride))
+        if len(ts) < 2:
+            continue
+        s = backend.score(frames_at(ts), [a.label, b.label])
+        margin = s[:, 0] - s[:, 1]  # > 0: looks like A
+        # gain of splitting before ts[k]: A-evidence before it plus B-evidence from it on
+        gain = [margin[:k].sum() - margin[k:].sum() for k in range(len(ts) + 1)]
+        k = int(np.argmax(gain))
+        split = ts[k] if k < len(ts) else min(ts[-1] + stride, b.end - 1)
+        out[i - 1] = Segment(a.start, split, a.label)
+        out[i] = Segment(split, b.end, b.label)
+    return out
 
 
 def video_sampler(episode, cameras: Sequence[str] = CAMERAS) -> FramesAt:
