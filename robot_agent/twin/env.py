@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -33,7 +33,6 @@ class TwinConfig:
     render: bool = True
     cups_right_only: bool = False
     push: bool = True  # whether Fallen's push happens (off only for tests of the layout itself)
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 def _release_gl_context() -> None:

@@ -33,6 +33,7 @@ CARRY_CLEARANCE = 0.13  # carried object's bottom at least this high (m) above t
 FINGERTIP_BELOW_SITE = 0.024  # fingertips reach this far past the grasp site along the approach axis
 IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
 IDLE_RISE = 0.012  # m per control step
+RIGHTING_DROP = 0.01  # m: a righted cup is released this high above the table
 PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
 MISS_CUP = 0.075  # missed-grasp shift for a cup (m): beyond the finger pads' half width plus the cup radius
 MISS_BOWL = 0.055  # missed-grasp shift for a bowl (m): outward, both fingers outside the lip
@@ -44,7 +45,7 @@ class ExpertConfig:
 
     speed: float = 0.22  # m/s for free moves
     slow_speed: float = 0.08  # m/s near objects (descend, place)
-    turn_speed: float = 1.2  # rad/s of gripper reorientation
+    turn_speed: float = 1.2  # rad/s of gripper reorientation (slower turns give a held cup more time to creep)
     close_steps: int = 8  # control steps to close the gripper
     settle_steps: int = 4
     open_steps: int = 6
@@ -220,14 +221,16 @@ class ExpertPlanner:
             return False
         return self._between_fingers(name, truth, g)
 
-    def _between_fingers(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame) -> bool:
+    def _between_fingers(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame,
+                         slack: float = 0.0) -> bool:
+        """The grasp centre sits where a grasp of ``name`` holds it (``slack`` widens the zone along the axis)."""
         pos, rot = _obj(truth, name)
         local = rot.T @ (g.position - pos)
         shape = SHAPES[name]
         assert isinstance(shape, Shell)
         radial = math.hypot(local[0], local[1])
         if name in CUPS:
-            return radial < 0.018 and 0.015 < local[2] < shape.height + 0.01
+            return radial < 0.018 + 0.3 * slack and 0.015 - slack < local[2] < shape.height + 0.01
         lip_r = shape.top_radius - shape.wall / 2
         return abs(radial - lip_r) < 0.014 and shape.height - 0.02 < local[2] < shape.height + 0.035
 
@@ -237,7 +240,7 @@ class ExpertPlanner:
         if target == "plate":
             return tz + PLATE.thickness + 0.006
         if target == "large_bowl":
-            return tz + task.NEST_SMALL + 0.008
+            return tz + task.NEST_SMALL + 0.025  # released above the large bowl's rim: the fingers must not touch it
         return tz + task.NEST_CUP + 0.012
 
     def _pick_place(self, sub: Subtask, base: Subtask, truth: PrivilegedTruth, g: kinematics.GraspFrame, arm: str,
@@ -286,10 +289,13 @@ class ExpertPlanner:
         wps.append(self._move(cur_pos, cur_rot, up, cur_rot, OPEN, "withdraw", slow=True))
         return wps
 
-    def _release_and_lift(self, g: kinematics.GraspFrame) -> list[Waypoint]:
-        back = g.position - 0.06 * g.rotation[:, 0]  # withdraw along the approach axis
+    def _release_and_lift(self, g: kinematics.GraspFrame | Waypoint) -> list[Waypoint]:
+        """Open, back off along the approach axis (clear of the object), then rise."""
+        back = g.position - 0.08 * g.rotation[:, 0]
+        up = back + np.array([0.0, 0.0, 0.06])
         return [Waypoint(g.position, g.rotation, OPEN, self.config.open_steps, "release"),
-                self._move(g.position, g.rotation, back, g.rotation, OPEN, "withdraw", slow=True)]
+                self._move(g.position, g.rotation, back, g.rotation, OPEN, "withdraw", slow=True),
+                self._move(back, g.rotation, up, g.rotation, OPEN, "withdraw", slow=True)]
 
     def _approach(self, g: kinematics.GraspFrame, gp: np.ndarray, gr: np.ndarray) -> list[Waypoint]:
         """Open, rise if low and far, go above the grasp point, descend onto it."""
@@ -315,10 +321,17 @@ class ExpertPlanner:
         cfg = self.config
         tilted = [c for c in CUPS if task.tilt_of(truth.pose(c).quaternion) > task.UPRIGHT_TILT]
         if not tilted:
-            near = [c for c in CUPS if self._between_fingers(c, truth, g)]
-            if near:
-                return self._release_and_lift(g)
-            return None
+            # a cup that slid in the fingers while turning may be held near its bottom edge
+            held = [c for c in CUPS if self._between_fingers(c, truth, g, slack=0.025)]
+            if not held:
+                return None
+            bottom = _obj(truth, held[0])[0][2]
+            if g.gripper <= HELD_MAX_OPENING and bottom > RIGHTING_DROP + 0.005:
+                # righted but still in the air (the chunk ended mid-way): set it down before letting go
+                down = g.position - np.array([0.0, 0.0, bottom - RIGHTING_DROP])
+                return [self._move(g.position, g.rotation, down, g.rotation, CLOSED, "place", slow=True),
+                        *self._release_and_lift(Waypoint(down, g.rotation, CLOSED, 1, "place"))]
+            return self._release_and_lift(g)
         cup = tilted[0]
         pos, rot = _obj(truth, cup)
         up = rot[:, 2]
@@ -355,11 +368,10 @@ class ExpertPlanner:
             wps.append(self._move(cur, cur_r, lifted, cur_r, CLOSED, "lift", slow=True))
             cur = lifted
         wps.append(self._move(cur, cur_r, cur, final_r, CLOSED, "turn"))
-        down = np.array([cur[0], cur[1], site_along + 0.01])
+        # let go just above the table: an upright cup lands standing, and the low hand stays clear of neighbours
+        down = np.array([cur[0], cur[1], site_along + RIGHTING_DROP])
         wps.append(self._move(cur, final_r, down, final_r, CLOSED, "place", slow=True))
-        wps.append(Waypoint(down, final_r, OPEN, cfg.open_steps, "release"))
-        back = down - 0.07 * final_r[:, 0]
-        wps.append(self._move(down, final_r, back, final_r, OPEN, "withdraw", slow=True))
+        wps += self._release_and_lift(Waypoint(down, final_r, CLOSED, 1, "place"))
         return wps
 
     # ---- trajectory generation -----------------------------------------------------------------------------

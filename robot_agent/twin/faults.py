@@ -25,7 +25,6 @@ class FaultConfig:
     kinds: tuple[str, ...] = FAULT_KINDS
     jitter_std: float = 0.006  # rad, on the arm joints
     hesitation_frames: tuple[int, int] = (10, 30)
-    missed_grasp_offset: float = 0.06  # m, beside the object
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.rate <= 1.0:

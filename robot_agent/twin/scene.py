@@ -108,7 +108,7 @@ def _tune_arm(spec: mujoco.MjSpec, arm: str) -> None:
         # the asset's finger contacts are soft (solimp dmin 2): a held object creeps out under load
         finger = spec.geom(f"{prefix}/10_{side}_gripper_finger")
         finger.solimp = (0.95, 0.99, 0.001, 0.5, 2)
-        finger.solref = (0.004, 1)
+        finger.solref = (0.005, 1)
     gripper = spec.body(f"{prefix}/gripper_link")
     gripper.add_site(name=f"{arm}_grasp", pos=(GRASP_SITE_X, 0, 0), size=(0.004, 0, 0), rgba=(0, 1, 0, 0))
     cam = spec.camera(f"{arm}_wrist")

@@ -20,6 +20,9 @@ CUPS = ("cup_a", "cup_b")
 
 # Contact settings that held grasps by friction (DESIGN §5): condim 4 (torsional friction), friction 1.
 _FRICTION = (1.0, 0.02, 0.0001)
+# Stiff contacts (like the fingers'): soft ones let a held cup creep through the fingers
+_SOLREF = (0.005, 1.0)
+_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
 _SEGMENTS = 16
 
 
@@ -96,7 +99,7 @@ def nest_offset(inner: Shell, outer: Shell) -> float:
 
 def _add_shell(body: mujoco.MjsBody, name: str, s: Shell, rgba: tuple[float, float, float, float]) -> None:
     """Bottom disc, tilted wall plates standing on it and (for bowls) a vertical lip, all primitive geoms."""
-    common = {"condim": 4, "friction": _FRICTION, "rgba": rgba}
+    common = {"condim": 4, "friction": _FRICTION, "rgba": rgba, "solref": _SOLREF, "solimp": _SOLIMP}
     body.add_geom(name=f"{name}/bottom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                   size=(s.bottom_radius, s.wall / 2, 0), pos=(0, 0, s.wall / 2), **common)
     taper_h = s.height - s.lip
@@ -140,7 +143,7 @@ def add_objects(spec: mujoco.MjSpec) -> None:
         if isinstance(shape, Plate):
             body.add_geom(name=f"{name}/disc", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                           size=(shape.radius, shape.thickness / 2, 0), pos=(0, 0, shape.thickness / 2),
-                          condim=4, friction=_FRICTION, rgba=shape.rgba)
+                          condim=4, friction=_FRICTION, rgba=shape.rgba, solref=_SOLREF, solimp=_SOLIMP)
             i = shape.mass * shape.radius ** 2
             body.mass = shape.mass
             body.ipos = (0, 0, shape.thickness / 2)
