@@ -193,15 +193,15 @@ class TablewareEnv:
         raw = PrivilegedTruth(scenario=self.scenario, objects=objects, sim_time=self.sim_time)
         return task.annotate(raw)
 
-    def render(self) -> dict[str, np.ndarray]:
-        """The three camera frames (H x W x 3 uint8)."""
+    def render(self, data: mujoco.MjData | None = None) -> dict[str, np.ndarray]:
+        """The three camera frames (H x W x 3 uint8) of ``data`` (default: the live simulation state)."""
         if self._renderer is None:
             s = self.config.image_size
             self._renderer = mujoco.Renderer(self.model, s, s)
         out = {}
         try:
             for cam in self.spec.cameras:
-                self._renderer.update_scene(self.data, camera=cam)
+                self._renderer.update_scene(self.data if data is None else data, camera=cam)
                 out[cam] = self._renderer.render().copy()
         finally:
             _release_gl_context()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 
+import mujoco
 import numpy as np
 
 from robot_agent.robot import Robot, RobotObservation
@@ -17,14 +18,17 @@ HOME_TOLERANCE = 1e-3
 class TwinRobot(Robot):
     """A ``TablewareEnv`` as a robot: ``apply_action`` advances the simulation by one control period.
 
-    One lock serialises every access to the simulation, so ``observe`` (rendering included) from a capture
-    thread never sees a half-stepped state.
+    One lock serialises every access to the simulation, so ``observe`` from a capture thread never sees a
+    half-stepped state. Rendering (≈20 ms for three cameras) happens outside it, from a copy of the state taken
+    under it, so the 20 Hz execute loop never waits for the cameras.
     """
 
     def __init__(self, config: TwinConfig | None = None, scenario: str = "ordered", seed: int = 0) -> None:
         self._lock = threading.Lock()
         self.env = TablewareEnv(config)
         self.spec = self.env.spec
+        self._render_lock = threading.Lock()  # one renderer: one capture at a time
+        self._render_data = mujoco.MjData(self.env.model)
         self._closed = False
         self.env.reset(scenario, seed)
         self._command = self.env.state().astype(np.float64)
@@ -35,9 +39,14 @@ class TwinRobot(Robot):
 
     def observe(self) -> RobotObservation:
         """Camera frames, proprio state and (twin only) privileged truth."""
-        with self._lock:
-            self._check_open()
-            return self.env.observe()
+        with self._render_lock:
+            with self._lock:
+                self._check_open()
+                state, truth = self.env.state(), self.env.truth()
+                if self.env.config.render:
+                    mujoco.mj_copyData(self._render_data, self.env.model, self.env.data)
+            images = self.env.render(self._render_data) if self.env.config.render else {}
+        return RobotObservation(images=images, state=state, privileged=truth)
 
     def apply_action(self, action: np.ndarray) -> None:
         """Command one joint-position target (14,) and advance one control period; ``ValueError`` (nothing
@@ -77,7 +86,7 @@ class TwinRobot(Robot):
 
     def close(self) -> None:
         """Free the renderer; later calls raise ``RuntimeError``."""
-        with self._lock:
+        with self._render_lock, self._lock:
             if not self._closed:
                 self.env.close()
                 self._closed = True
