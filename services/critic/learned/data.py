@@ -1,0 +1,276 @@
+"""Critic training and evaluation data from recorded LeRobot v3.0 datasets (``robot_agent/twin/recording.py``).
+
+Segments come from a per-frame subtask column chosen by ``source``: ``"gt"`` reads ``subtask_gt`` (the twin's
+truth), ``"auto"`` reads ``subtask_auto`` (the annotation pipeline); both go through ``labels.find_segments``.
+Anomaly flags are always ``anomaly_gt``. Frames are decoded once, tiled for the model (``model.tile_views``) and kept
+in a uint8 ``.npy`` cache (memory-mapped) so that training epochs and resumed runs do not decode video again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot_agent.twin.faults import ANOMALY_KINDS
+from robot_agent.twin.recording import LeRobotDataset
+from services.critic.learned.labels import (
+    DEFAULT_LABELS,
+    LabelConfig,
+    Segment,
+    find_segments,
+    lmax_per_subtask,
+    segment_labels,
+)
+from services.critic.learned.model import tile_views
+from trisystem import vocabulary
+from trisystem.progress import ANOMALY_TOKEN
+
+
+@dataclass(frozen=True)
+class EpisodeLabels:
+    """One episode's segments and per-frame targets (text "" and value NaN where a frame has no target)."""
+
+    index: int
+    length: int
+    segments: tuple[Segment, ...]
+    subtask: np.ndarray  # (T,) object: the segment's subtask (what the Critic is asked) or ""
+    text: np.ndarray  # (T,) object: the target: bin text, "<aci>" or "" (no target)
+    value: np.ndarray  # (T,) float64: V_t (also for <aci> frames), NaN outside segments
+    aci: np.ndarray  # (T,) bool: target is <aci>
+    anomaly: np.ndarray  # (T,) bool: the recorded anomaly flag
+    meta: dict
+    extra: tuple[tuple[int, str], ...] = ()  # (frame, subtask): <aci> targets past an anomalous segment's end
+
+
+class DatasetUnion:
+    """Several recorded datasets read as one (episodes numbered in order); the reader API the Critic uses."""
+
+    def __init__(self, roots: Sequence[str | Path]) -> None:
+        if not roots:
+            raise ValueError("no dataset given")
+        self.parts = [LeRobotDataset(r) for r in roots]
+        self.root = Path(roots[0])
+        self.roots = [p.root for p in self.parts]
+        cams = {p.cameras for p in self.parts}
+        if len(cams) != 1:
+            raise ValueError(f"datasets disagree on cameras: {sorted(cams)}")
+        self.cameras: tuple[str, ...] = self.parts[0].cameras
+        self._index = [(k, i) for k, p in enumerate(self.parts) for i in range(p.num_episodes)]
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self._index)
+
+    def _where(self, episode_index: int) -> tuple[LeRobotDataset, int]:
+        if not 0 <= episode_index < len(self._index):
+            raise IndexError(f"episode {episode_index} out of range ({len(self._index)} episodes)")
+        k, i = self._index[episode_index]
+        return self.parts[k], i
+
+    def episode(self, episode_index: int) -> Any:
+        ds, i = self._where(episode_index)
+        return ds.episode(i)
+
+    def iter_frames(self, episode_index: int, camera: str) -> Iterator[np.ndarray]:
+        ds, i = self._where(episode_index)
+        return ds.iter_frames(i, camera)
+
+    def key(self) -> str:
+        return "|".join(str(r.resolve()) for r in self.roots)
+
+
+def open_dataset(roots: str | Path | Sequence[str | Path]) -> DatasetUnion:
+    """The recorded dataset(s) at ``roots``; ``FileNotFoundError`` naming a path that is not one."""
+    return DatasetUnion([roots] if isinstance(roots, (str, Path)) else list(roots))
+
+
+def episode_segments(ds: DatasetUnion, source: str = "gt", config: LabelConfig = DEFAULT_LABELS,
+                     episodes: Sequence[int] | None = None) -> dict[int, list[Segment]]:
+    """Segments of every (or the listed) episode; the terminal "task completed" is not a subtask to evaluate.
+
+    With ``source="gt"`` the twin's recorded attempt starts (episode metadata ``segments/start``) also cut segments;
+    other sources are segmented from their columns alone (the recorded attempts are ground truth)."""
+    terminal = vocabulary.load().terminal
+    out = {}
+    for i in range(ds.num_episodes) if episodes is None else episodes:
+        ep = ds.episode(i)
+        subtasks = ["" if s == terminal else str(s) for s in ep.subtask(source)]
+        starts = ep.meta.get("segments/start") or [] if source == "gt" else []
+        out[i] = find_segments(subtasks, ep.anomaly, episode=i, config=config, boundaries=[int(s) for s in starts],
+                               accidents=accident_frames(ep.fault, ep.meta.get("push_frame")))
+    return out
+
+
+def accident_frames(faults: Sequence[str], push_frame: int | None = None) -> list[int]:
+    """Frames where an accident starts, as far as the recording pins them: rises of an anomaly-kind fault (a drop,
+    the push) and the recorded push frame."""
+    out = [f for f, k in enumerate(faults) if k in ANOMALY_KINDS and (f == 0 or faults[f - 1] != k)]
+    if push_frame is not None and int(push_frame) >= 0:
+        out.append(int(push_frame))
+    return sorted(set(out))
+
+
+def label_episodes(ds: DatasetUnion, segments: dict[int, list[Segment]], lmax: dict[str, float],
+                   config: LabelConfig = DEFAULT_LABELS) -> list[EpisodeLabels]:
+    """Per-frame targets of the episodes in ``segments``, using the training corpus' ``lmax``."""
+    out = []
+    for i, segs in segments.items():
+        ep = ds.episode(i)
+        n = ep.length
+        subtask = np.full(n, "", dtype=object)
+        text = np.full(n, "", dtype=object)
+        value = np.full(n, np.nan)
+        aci = np.zeros(n, dtype=bool)
+        extra: list[tuple[int, str]] = []
+        meta = {k: v for k, v in ep.meta.items() if isinstance(v, (str, int, float, bool))}
+        meta["timeout_ends"] = _timeout_ends(ep.meta)
+        unfinished = _unfinished(segs, meta)
+        for seg in segs:
+            subtask[seg.start:seg.end] = seg.subtask  # the question asked on these frames, target or not
+        for seg in segs:
+            if seg.subtask not in lmax or seg is unfinished or seg.end in meta["timeout_ends"]:
+                continue  # never seen in training (no value scale), or never completed (no MC return): no target
+            for fl in segment_labels(seg, lmax, config, n):
+                if fl.frame < seg.end:
+                    text[fl.frame], value[fl.frame], aci[fl.frame] = fl.text, fl.value, fl.anomaly
+                elif subtask[fl.frame] != seg.subtask:
+                    # past the end, unless a retry of the same subtask follows: its frames are its own progress
+                    extra.append((fl.frame, fl.subtask))
+        out.append(EpisodeLabels(i, n, tuple(segs), subtask, text, value, aci, np.asarray(ep.anomaly, bool), meta,
+                                 tuple(extra)))
+    return out
+
+
+def _timeout_ends(meta: dict) -> list[int]:
+    """End frames of attempts the recorder says timed out (twin episode metadata ``segments/*``; none elsewhere)."""
+    ends, outcomes = meta.get("segments/end"), meta.get("segments/outcome")
+    if not ends or not outcomes:
+        return []
+    return [int(e) for e, o in zip(ends, outcomes, strict=False) if o == "timeout"]
+
+
+def _unfinished(segs: Sequence[Segment], meta: dict) -> Segment | None:
+    """The last segment of a failed episode when it is not an accident: it timed out, so it has no completion."""
+    if meta.get("success") is False and segs and not segs[-1].anomalous:
+        return segs[-1]
+    return None
+
+
+def completed_segments(el: EpisodeLabels) -> list[Segment]:
+    """The segments of an episode that ended in completion (not accidents, not timeouts, not the unfinished end)."""
+    unfinished = _unfinished(el.segments, el.meta)
+    timeouts = set(el.meta.get("timeout_ends", []))
+    return [s for s in el.segments if not s.anomalous and s is not unfinished and s.end not in timeouts]
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """A seeded train/validation split of episode indices (at least one validation episode when n > 1)."""
+    if n < 1:
+        raise ValueError("dataset has no episodes")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(n).tolist()
+    n_val = 0 if n == 1 or val_fraction == 0 else max(1, round(n * val_fraction))
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+def corpus_lmax(ds: DatasetUnion, train: Sequence[int], source: str, config: LabelConfig) -> dict[str, float]:
+    """L_max^g over the training episodes."""
+    segs = episode_segments(ds, source, config, train)
+    return lmax_per_subtask([s for ss in segs.values() for s in ss], config)
+
+
+def episode_tiles(ds: DatasetUnion, index: int, cameras: Sequence[str], view_size: int) -> Iterator[np.ndarray]:
+    """The episode's frames, each camera decoded in lockstep and tiled for the model."""
+    missing = [c for c in cameras if c not in ds.cameras]
+    if missing:
+        raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
+    streams = [ds.iter_frames(index, c) for c in cameras]
+    for views in zip(*streams, strict=True):
+        yield tile_views(list(views), view_size)
+
+
+@dataclass
+class FrameSet:
+    """Labeled frames ready for training: tiled images (memory-mapped) and their targets."""
+
+    tiles: np.ndarray  # (M, H, W, 3) uint8, one per distinct frame
+    row: np.ndarray  # (N,) int: the tile of each sample (a frame may be asked about two subtasks)
+    episode: np.ndarray  # (N,) int
+    frame: np.ndarray  # (N,) int
+    subtask: list[str]
+    text: list[str]
+    value: np.ndarray  # (N,) float
+
+    def __len__(self) -> int:
+        return len(self.text)
+
+    @property
+    def aci(self) -> np.ndarray:
+        return np.array([t == ANOMALY_TOKEN for t in self.text], dtype=bool)
+
+    def images(self, samples: np.ndarray) -> np.ndarray:
+        """The tiles of the given sample indices, as an in-memory array."""
+        return np.asarray(self.tiles[self.row[samples]])
+
+
+def select_frames(labels: Sequence[EpisodeLabels], stride: int) -> list[tuple[int, int, str, str]]:
+    """(episode, frame, subtask, target) to train on: every ``stride``-th frame with a bin target, and every
+    ``<aci>`` target (they are rare), including those past a segment's end."""
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    out = []
+    for el in labels:
+        for f in range(el.length):
+            if el.text[f] and (f % stride == 0 or el.aci[f]):
+                out.append((el.index, f, str(el.subtask[f]), str(el.text[f])))
+        out.extend((el.index, f, g, ANOMALY_TOKEN) for f, g in el.extra)
+    return out
+
+
+def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, cameras: Sequence[str],
+                    view_size: int, cache_dir: Path, progress: bool = True) -> FrameSet:
+    """Decode, tile and cache the selected frames (reusing a cache made from the same inputs)."""
+    picks = select_frames(labels, stride)
+    if not picks:
+        raise ValueError(f"no labeled frames in {ds.root} (no subtask segments?)")
+    frames = sorted({(e, f) for e, f, _, _ in picks})
+    row_of = {ef: r for r, ef in enumerate(frames)}
+    key = hashlib.sha256(json.dumps([ds.key(), frames, list(cameras), view_size]).encode()).hexdigest()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"tiles-{key[:16]}.npy"
+    shape = (len(frames), view_size, view_size * len(cameras), 3)
+    if not (path.exists() and np.load(path, mmap_mode="r").shape == shape):
+        tmp = path.with_suffix(".tmp.npy")
+        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
+        wanted: dict[int, dict[int, int]] = {}
+        for (e, f), row in row_of.items():
+            wanted.setdefault(e, {})[f] = row
+        it = wanted.items()
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(wanted), desc="decoding episodes", unit="ep")
+        for e, rows in it:
+            for f, tile in enumerate(episode_tiles(ds, e, cameras, view_size)):
+                if f in rows:
+                    arr[rows[f]] = tile
+        arr.flush()
+        del arr
+        tmp.rename(path)
+    by_ep = {el.index: el for el in labels}
+    return FrameSet(
+        tiles=np.load(path, mmap_mode="r"),
+        row=np.array([row_of[(e, f)] for e, f, _, _ in picks]),
+        episode=np.array([e for e, _, _, _ in picks]),
+        frame=np.array([f for _, f, _, _ in picks]),
+        subtask=[g for _, _, g, _ in picks],
+        text=[t for _, _, _, t in picks],
+        value=np.array([by_ep[e].value[f] if t != ANOMALY_TOKEN else np.nan for e, f, _, t in picks]),
+    )

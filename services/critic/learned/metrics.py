@@ -1,0 +1,181 @@
+"""The Critic's evaluation figures, computed from per-frame predictions on recorded episodes. Pure, no model.
+
+- VOC (value-order correlation, GVL's metric): Spearman correlation of the predicted value with time inside each
+  completed true segment (frames where the Critic gave a progress verdict; at least ``min_frames``), averaged
+  over segments. A segment whose predictions are constant scores 0 (no ordering information).
+- value MAE: mean |V_pred - V_true| over frames whose target is a bin and whose verdict is progress.
+- ``<aci>`` recall: an accident (the onset of an anomalous segment, ``labels``) is caught when the Critic, asked
+  about that segment's subtask, says ``<aci>`` on a frame in [onset, onset + recall_window]. Frames past the
+  segment's end are asked about the same subtask too, as the runtime keeps asking until the Critic fires
+  (``EpisodePredictions.aci_hits``).
+- false alarms: an ``<aci>`` *event* is a run of consecutive ``<aci>`` verdicts (the runtime preempts on its first
+  frame); it is false when it starts outside every accident zone [onset, segment end + recall_window). Reported per
+  episode.
+- completion-trigger timing: for each completed segment (non-anomalous, and not the unfinished end of a failed
+  episode), the first frame with V_pred > tau_succ(g) minus the segment's last frame; negative = early. Segments
+  with no trigger are misses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.critic.learned.data import EpisodeLabels, completed_segments
+from trisystem.progress import TAU_SUCC
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NaN/inf floats replaced by None, so that the JSON written is standard."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def spearman(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> float:
+    """Spearman's rank correlation (average ranks for ties); 0 when either side is constant."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) != len(y) or len(x) < 2:
+        raise ValueError(f"spearman needs two equal-length sequences of >= 2, got {len(x)} and {len(y)}")
+    rx, ry = _rank(x), _rank(y)
+    sx, sy = rx.std(), ry.std()
+    if sx == 0 or sy == 0:
+        return 0.0
+    return float(((rx - rx.mean()) * (ry - ry.mean())).mean() / (sx * sy))
+
+
+def _rank(a: np.ndarray) -> np.ndarray:
+    order = np.argsort(a, kind="mergesort")
+    ranks = np.empty(len(a))
+    ranks[order] = np.arange(len(a), dtype=float)
+    for v in np.unique(a):
+        m = a == v
+        if m.sum() > 1:
+            ranks[m] = ranks[m].mean()
+    return ranks
+
+
+@dataclass(frozen=True)
+class EpisodePredictions:
+    """The Critic's verdict on every frame of one episode (asked about the true subtask of that frame)."""
+
+    labels: EpisodeLabels
+    kind: np.ndarray  # (T,) object: "progress" | "anomaly" | "no_verdict" | "" (frame not evaluated)
+    value: np.ndarray  # (T,) float: the predicted V where kind == "progress", else NaN
+    aci_hits: dict[int, bool] | None = None  # onset -> caught, when frames past the segment end were asked too
+    p_aci: np.ndarray | None = None  # (T,) share of <aci> among the verdict tokens (for re-thresholding)
+    bin_value: np.ndarray | None = None  # (T,) V of the most likely bin, whatever the kind
+    aci_max: dict[int, float] | None = None  # onset -> max p_aci over its recall window
+
+    def rethreshold(self, threshold: float) -> EpisodePredictions:
+        """The verdicts this episode would get with ``aci_threshold = threshold`` (needs the diagnostics)."""
+        if self.p_aci is None or self.bin_value is None or self.aci_max is None:
+            raise ValueError("rethreshold needs p_aci, bin_value and aci_max")
+        decided = (self.kind == "progress") | (self.kind == "anomaly")
+        aci = decided & (self.p_aci >= threshold)
+        kind = self.kind.copy()
+        kind[decided] = "progress"
+        kind[aci] = "anomaly"
+        value = np.where(decided & ~aci, self.bin_value, np.nan)
+        hits = {o: m >= threshold for o, m in self.aci_max.items()}
+        return EpisodePredictions(self.labels, kind, value, hits, self.p_aci, self.bin_value, self.aci_max)
+
+    def __post_init__(self) -> None:
+        n = self.labels.length
+        if len(self.kind) != n or len(self.value) != n:
+            raise ValueError(f"episode {self.labels.index}: {len(self.kind)} verdicts for {n} frames")
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    recall_window: int = 10
+    min_frames: int = 5
+
+
+def aci_events(kind: np.ndarray) -> list[int]:
+    """First frames of runs of consecutive ``<aci>`` verdicts."""
+    a = kind == "anomaly"
+    return [int(i) for i in np.flatnonzero(a & ~np.concatenate([[False], a[:-1]]))]
+
+
+def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None = None,
+            config: MetricConfig = MetricConfig()) -> dict:
+    """Every figure of the module doc over ``preds``."""
+    tau = dict(tau or {})
+    vocs: list[float] = []
+    abs_err: list[float] = []
+    onsets = caught = 0
+    false_alarms = 0
+    timing: list[int] = []
+    misses = completed = 0
+    n_eval = n_nv = 0
+    per_subtask: dict[str, list[float]] = {}
+    for p in preds:
+        el = p.labels
+        evaluated = p.kind != ""
+        n_eval += int(evaluated.sum())
+        n_nv += int((p.kind == "no_verdict").sum())
+        prog = p.kind == "progress"
+        target_bin = (el.text != "") & ~el.aci
+        m = prog & target_bin
+        abs_err.extend(np.abs(p.value[m] - el.value[m]).tolist())
+        done = completed_segments(el)
+        for seg in done:
+            idx = np.arange(seg.start, seg.end)
+            idx = idx[prog[idx]]
+            if len(idx) >= config.min_frames:
+                r = spearman(idx, p.value[idx])
+                vocs.append(r)
+                per_subtask.setdefault(seg.subtask, []).append(r)
+        zone = np.zeros(el.length, dtype=bool)
+        for seg in el.segments:
+            if seg.onset is None:
+                continue
+            onsets += 1
+            if p.aci_hits is not None and seg.onset in p.aci_hits:
+                caught += int(p.aci_hits[seg.onset])
+            else:
+                caught += int((p.kind[seg.onset:min(seg.end, seg.onset + config.recall_window + 1)] == "anomaly").any())
+            zone[seg.onset:seg.end + config.recall_window] = True
+        false_alarms += sum(1 for f in aci_events(p.kind) if not zone[f])
+        for seg in done:
+            completed += 1
+            t = tau.get(seg.subtask, TAU_SUCC)
+            idx = np.arange(seg.start, seg.end)
+            trig = idx[prog[idx] & (p.value[idx] > t)]
+            if len(trig):
+                timing.append(int(trig[0]) - (seg.end - 1))
+            else:
+                misses += 1
+    n_ep = max(1, len(preds))
+    t_arr = np.array(timing, dtype=float)
+    return {
+        "episodes": len(preds),
+        "frames_evaluated": n_eval,
+        "no_verdict": n_nv,
+        "no_verdict_rate": n_nv / max(1, n_eval),
+        "voc": float(np.mean(vocs)) if vocs else float("nan"),
+        "voc_segments": len(vocs),
+        "voc_per_subtask": {g: float(np.mean(v)) for g, v in sorted(per_subtask.items())},
+        "value_mae": float(np.mean(abs_err)) if abs_err else float("nan"),
+        "aci_onsets": onsets,
+        "aci_recall": caught / onsets if onsets else float("nan"),
+        "false_alarms": false_alarms,
+        "false_alarms_per_episode": false_alarms / n_ep,
+        "completion": {
+            "segments": completed,
+            "triggered": len(timing),
+            "missed": misses,
+            "mean_abs_error_frames": float(np.abs(t_arr).mean()) if len(t_arr) else float("nan"),
+            "median_error_frames": float(np.median(t_arr)) if len(t_arr) else float("nan"),
+            "early_by_more_than_10": int((t_arr < -10).sum()),
+        },
+    }

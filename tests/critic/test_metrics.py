@@ -1,0 +1,84 @@
+"""Evaluation figures and calibration rules on hand-made predictions (no model)."""
+
+import numpy as np
+import pytest
+
+from services.critic.learned.calibrate import calibrate_aci_threshold, calibrate_subtask, longest_stall, trigger_error
+from services.critic.learned.data import EpisodeLabels
+from services.critic.learned.labels import Segment
+from services.critic.learned.metrics import EpisodePredictions, aci_events, compute, spearman
+
+
+def _episode(n: int = 100) -> EpisodeLabels:
+    segs = (Segment(0, "a", 0, 40), Segment(0, "b", 40, 60, onset=45), Segment(0, "b", 60, 100))
+    subtask = np.array(["a"] * 40 + ["b"] * 60, dtype=object)
+    text = np.full(n, "", dtype=object)
+    value = np.full(n, np.nan)
+    aci = np.zeros(n, bool)
+    value[:40] = np.arange(1, 41) / 40 - 1
+    value[60:] = np.arange(1, 41) / 40 - 1
+    text[:40] = text[60:] = "50"
+    text[45:60] = "<aci>"
+    aci[45:60] = True
+    return EpisodeLabels(0, n, segs, subtask, text, value, aci, np.r_[np.zeros(40), np.ones(20), np.zeros(40)] > 0,
+                         {"success": True})
+
+
+def test_spearman():
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert spearman([1, 2, 3], [5, 5, 5]) == 0.0
+    assert spearman([1, 2, 3, 4], [1, 1, 2, 2]) == pytest.approx(0.894427, abs=1e-5)
+
+
+def test_perfect_critic_meets_every_goal():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    kind[45:60] = "anomaly"
+    value = np.where(kind == "progress", el.value, np.nan)
+    value[40:45] = -0.9
+    fig = compute([EpisodePredictions(el, kind, value)])
+    assert fig["voc"] == pytest.approx(1.0) and fig["value_mae"] == pytest.approx(0.0)
+    assert fig["aci_onsets"] == 1 and fig["aci_recall"] == 1.0 and fig["false_alarms"] == 0
+    c = fig["completion"]
+    assert c["segments"] == 2 and c["missed"] == 0
+    assert c["median_error_frames"] == -1.0  # V = -1/40 > -0.041 one frame before the end
+
+
+def test_late_detection_and_false_alarm_are_counted():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    kind[57] = "anomaly"  # 12 frames after the onset: too late
+    kind[10:13] = "anomaly"  # one false alarm event of three frames
+    value = np.where(kind == "progress", el.value, -0.5)
+    fig = compute([EpisodePredictions(el, kind, value)])
+    assert fig["aci_recall"] == 0.0
+    assert fig["false_alarms"] == 1 and aci_events(kind) == [10, 57]
+    caught = EpisodePredictions(el, kind, value, aci_hits={45: True})  # asked past the segment's end and caught
+    assert compute([caught])["aci_recall"] == 1.0
+
+
+def test_rethreshold_and_aci_threshold_calibration():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    p = np.full(100, 0.1)
+    p[45:50] = 0.85  # the accident
+    p[20] = 0.6  # a doubtful frame: a false alarm at thresholds up to 0.6
+    pred = EpisodePredictions(el, kind, el.value.copy(), {45: False}, p, np.nan_to_num(el.value, nan=-0.5),
+                              {45: 0.85})
+    assert compute([pred.rethreshold(0.5)])["false_alarms"] == 1
+    assert compute([pred.rethreshold(0.7)])["aci_recall"] == 1.0
+    assert compute([pred.rethreshold(0.9)])["aci_recall"] == 0.0
+    assert calibrate_aci_threshold([pred])["aci_threshold"] == 0.8  # highest threshold with recall 1, no alarm
+
+
+def test_tau_and_stall_calibration():
+    ramp = np.linspace(-1, 0, 50)
+    assert trigger_error(ramp, -0.041) == -2 and trigger_error(ramp, -0.001) == 0 and trigger_error(ramp, 0.5) is None
+    assert longest_stall(np.array([-1, -0.5, -0.5, -0.5, -0.2, np.nan, -0.1])) == 2
+    early = ramp.copy()
+    early[40:] = -0.02  # a plateau just below completion: any tau under -0.02 fires 9 frames early on it
+    cal = calibrate_subtask([ramp, early], lmax=50.0)
+    # tau = -0.025 (bin >= 98): early by 1 and 9 frames, doubled: mean 10, beats never firing on the plateau (50)
+    assert cal["tau_succ"] == pytest.approx(-0.025) and cal["missed"] == 0 and cal["segments"] == 2
+    assert calibrate_subtask([np.full(20, -0.8)], lmax=20.0)["tau_succ"] == -0.041  # never fires: the default
