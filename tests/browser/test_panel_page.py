@@ -45,13 +45,14 @@ def test_start_watch_and_stop_a_twin_task(browser, panel):
     assert page.input_value("#instruction"), "the default instruction comes from the vocabulary"
 
     page.click("#start")
-    page.wait_for_function("document.querySelector('#s-state').dataset.state === 'running'", timeout=30_000)
+    # Generous waits: on a loaded 2-core machine five processes and a browser share the CPU; a passing run is fast.
+    page.wait_for_function("document.querySelector('#s-state').dataset.state === 'running'", timeout=90_000)
     task_id = page.inner_text("#s-id")
     # The chart grows: critic verdicts stream in, the start Brain call and first subtask are marked.
-    page.wait_for_function("Number(document.querySelector('#chart').dataset.values) >= 3", timeout=30_000)
+    page.wait_for_function("Number(document.querySelector('#chart').dataset.values) >= 3", timeout=90_000)
     first = int(page.get_attribute("#chart", "data-values"))
     page.wait_for_function(f"Number(document.querySelector('#chart').dataset.values) > {first + 10}",
-                           timeout=30_000)
+                           timeout=90_000)
     assert int(page.get_attribute("#chart", "data-subtasks")) >= 1
     # A second Brain call (a completed subtask, or a preemption) shows the chart's markers in the screenshot.
     page.wait_for_function("Number(document.querySelector('#chart').dataset.brainCalls) >= 2", timeout=90_000)
