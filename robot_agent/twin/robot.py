@@ -27,7 +27,8 @@ class TwinRobot(Robot):
         self._lock = threading.Lock()
         self.env = TablewareEnv(config)
         self.spec = self.env.spec
-        self._render_lock = threading.Lock()  # one renderer: one capture at a time
+        # One GL context: whatever renders holds this lock, always taken before ``_lock``.
+        self._render_lock = threading.Lock()
         self._render_data = mujoco.MjData(self.env.model)
         self._closed = False
         self.env.reset(scenario, seed)
@@ -73,7 +74,8 @@ class TwinRobot(Robot):
 
     def start_episode(self, scenario: str, seed: int) -> None:
         """Lay out ``scenario``'s layout for ``seed`` with the arms at home."""
-        with self._lock:
+        # reset renders its first observation: it must not share the GL context with a capture in progress
+        with self._render_lock, self._lock:
             self._check_open()
             self.env.reset(scenario, seed)
             self._command = self.env.state().astype(np.float64)

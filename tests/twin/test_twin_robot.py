@@ -38,6 +38,31 @@ def test_observe_from_a_thread_while_acting() -> None:
         robot.close()
 
 
+def test_start_episode_while_a_capture_thread_renders() -> None:
+    """A new layout renders its first frame: it must wait for a capture in progress (one GL context)."""
+    robot = TwinRobot(TwinConfig(render=True))
+    try:
+        errors: list[BaseException] = []
+        done = threading.Event()
+
+        def capture() -> None:
+            try:
+                while not done.is_set():
+                    robot.observe()
+            except BaseException as e:  # noqa: BLE001 - reported by the assertion below
+                errors.append(e)
+
+        t = threading.Thread(target=capture)
+        t.start()
+        for seed in range(3):
+            robot.start_episode("ordered", seed)
+        done.set()
+        t.join(timeout=60)
+        assert not errors, errors
+    finally:
+        robot.close()
+
+
 def test_reset_to_home_is_smooth_and_arrives() -> None:
     robot = TwinRobot(TwinConfig(render=False), scenario="scattered", seed=2)
     try:
