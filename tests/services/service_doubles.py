@@ -18,7 +18,7 @@ from services.common.backend import Card
 from services.common.testing import RunningServer
 from services.critic.backend import CriticBackend, Verdict
 from trisystem import vocabulary
-from trisystem.codec import image_to_proto, tensor_to_proto
+from trisystem.codec import image_to_proto, observation_to_proto, tensor_to_proto
 from trisystem.progress import BINS, bin_to_value
 from trisystem.v1 import common_pb2
 
@@ -109,3 +109,8 @@ def channel(srv: RunningServer) -> grpc.Channel:
     limit = srv.server.config.max_message_bytes
     return grpc.insecure_channel(srv.address, options=[("grpc.max_send_message_length", limit),
                                                        ("grpc.max_receive_message_length", limit)])
+
+
+def wire(obs: RobotObservation, seq: int = 1) -> common_pb2.Observation:
+    """A twin observation as the agent would send it."""
+    return observation_to_proto(obs, robot_id="twin", seq=seq, capture_time=0.0)

@@ -11,25 +11,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import grpc  # noqa: E402
 import mujoco  # noqa: E402
 import pytest  # noqa: E402
-from service_doubles import channel  # noqa: E402
+from service_doubles import channel, wire  # noqa: E402
 
 from robot_agent.robot import RobotObservation  # noqa: E402
-from robot_agent.twin.env import TablewareEnv, TwinConfig  # noqa: E402
+from robot_agent.twin.env import TablewareEnv  # noqa: E402
 from services.common.testing import RunningServer, serve_in_thread  # noqa: E402
 from trisystem import vocabulary  # noqa: E402
-from trisystem.codec import observation_to_proto  # noqa: E402
 from trisystem.progress import ANOMALY_TOKEN, TAU_SUCC  # noqa: E402
 from trisystem.v1 import brain_pb2, brain_pb2_grpc, common_pb2, critic_pb2, critic_pb2_grpc  # noqa: E402
 
 VOCAB = vocabulary.load()
 LARGE_BOWL, SMALL_BOWL, CUP, RECOVERY = (s.text for s in VOCAB.subtasks)
-
-
-@pytest.fixture(scope="module")
-def env() -> Iterator[TablewareEnv]:
-    e = TablewareEnv(TwinConfig(render=True, push=False))
-    yield e
-    e.close()
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +34,6 @@ def brain() -> Iterator[RunningServer]:
 def critic() -> Iterator[RunningServer]:
     with serve_in_thread("critic", "oracle") as srv:
         yield srv
-
-
-def wire(obs: RobotObservation, seq: int = 1) -> common_pb2.Observation:
-    return observation_to_proto(obs, robot_id="twin", seq=seq, capture_time=0.0)
 
 
 def settle(env: TablewareEnv, steps: int = 10) -> RobotObservation:

@@ -10,13 +10,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import grpc  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from service_doubles import channel  # noqa: E402
+from service_doubles import channel, wire  # noqa: E402
 
 from robot_agent.robot import RobotObservation  # noqa: E402
 from robot_agent.twin.env import TablewareEnv, TwinConfig  # noqa: E402
 from services.common.testing import RunningServer, serve_in_thread  # noqa: E402
 from trisystem import vocabulary  # noqa: E402
-from trisystem.codec import chunk_from_proto, observation_to_proto  # noqa: E402
+from trisystem.codec import chunk_from_proto  # noqa: E402
 from trisystem.progress import TAU_SUCC  # noqa: E402
 from trisystem.v1 import (  # noqa: E402
     brain_pb2,
@@ -33,20 +33,9 @@ LARGE_BOWL, SMALL_BOWL = VOCAB.subtasks[0].text, VOCAB.subtasks[1].text
 
 
 @pytest.fixture(scope="module")
-def env() -> Iterator[TablewareEnv]:
-    e = TablewareEnv(TwinConfig(render=True, push=False))
-    yield e
-    e.close()
-
-
-@pytest.fixture(scope="module")
 def cerebellum() -> Iterator[RunningServer]:
     with serve_in_thread("cerebellum", "scripted") as srv:
         yield srv
-
-
-def wire(obs: RobotObservation, seq: int = 1) -> common_pb2.Observation:
-    return observation_to_proto(obs, robot_id="twin", seq=seq, capture_time=0.0)
 
 
 def act(srv: RunningServer, obs: RobotObservation, subtask: str, **kw: int) -> common_pb2.ActionChunk:
