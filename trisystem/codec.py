@@ -53,14 +53,18 @@ def tensor_from_proto(t: pb.Tensor, *, name: str = "tensor", shape: tuple[int | 
     return a
 
 
-def image_to_proto(camera: str, frame: np.ndarray, *, jpeg_quality: int | None = None) -> pb.Image:
-    """Encode an H x W x 3 uint8 RGB frame raw (default) or as JPEG."""
+def _check_frame(camera: str, frame: np.ndarray) -> None:
     if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
         raise CodecError(f"camera {camera}: frame must be H x W x 3 uint8, got {frame.shape} {frame.dtype}")
+
+
+def image_to_proto(camera: str, frame: np.ndarray, *, jpeg_quality: int | None = None) -> pb.Image:
+    """Encode an H x W x 3 uint8 RGB frame raw (default) or as JPEG."""
     if jpeg_quality is None:
-        h, w, c = frame.shape
-        return pb.Image(camera=camera, raw=pb.RawFrame(data=np.ascontiguousarray(frame).tobytes(), height=h,
-                                                       width=w, channels=c))
+        img = pb.Image()
+        _raw_into(img, camera, frame)
+        return img
+    _check_frame(camera, frame)
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     if not ok:
         raise CodecError(f"camera {camera}: JPEG encoding failed")
@@ -145,9 +149,8 @@ def observation_to_proto(obs: RobotObservation, *, robot_id: str, seq: int, capt
 
 
 def _raw_into(img: pb.Image, camera: str, frame: np.ndarray) -> None:
-    """Fill ``img`` with a raw frame in place (same checks as ``image_to_proto``)."""
-    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-        raise CodecError(f"camera {camera}: frame must be H x W x 3 uint8, got {frame.shape} {frame.dtype}")
+    """Fill ``img`` with a raw frame in place."""
+    _check_frame(camera, frame)
     img.camera = camera
     h, w, c = frame.shape
     img.raw.data = np.ascontiguousarray(frame).tobytes()
