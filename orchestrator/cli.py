@@ -20,6 +20,7 @@ from orchestrator.http import create_app
 from orchestrator.scheduler import SchedulerConfig
 from orchestrator.service import Orchestrator, OrchestratorConfig
 from orchestrator.session import SessionConfig
+from trisystem import defaults
 from trisystem.progress import N_STAG, TAU_SUCC
 
 log = logging.getLogger("trisystem.orchestrator")
@@ -28,11 +29,12 @@ log = logging.getLogger("trisystem.orchestrator")
 def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Arguments of ``trisystem orchestrator``."""
     parser.add_argument("--host", default="127.0.0.1", help="address both servers bind (default loopback)")
-    parser.add_argument("--link-port", type=int, default=8701, help="AgentLink gRPC port")
-    parser.add_argument("--http-port", type=int, default=8700, help="panel, REST API and /metrics")
-    parser.add_argument("--brain", default="127.0.0.1:8711", help="Brain server address")
-    parser.add_argument("--cerebellum", default="127.0.0.1:8712", help="Cerebellum server address")
-    parser.add_argument("--critic", default="127.0.0.1:8713", help="Critic server address")
+    parser.add_argument("--link-port", type=int, default=defaults.LINK_PORT, help="AgentLink gRPC port")
+    parser.add_argument("--http-port", type=int, default=defaults.HTTP_PORT, help="panel, REST API and /metrics")
+    parser.add_argument("--brain", default=defaults.address(defaults.BRAIN_PORT), help="Brain server address")
+    parser.add_argument("--cerebellum", default=defaults.address(defaults.CEREBELLUM_PORT),
+                        help="Cerebellum server address")
+    parser.add_argument("--critic", default=defaults.address(defaults.CRITIC_PORT), help="Critic server address")
     parser.add_argument("--tau-succ", type=float, default=TAU_SUCC, help="completion threshold on V_t")
     parser.add_argument("--n-stag", type=int, default=N_STAG, help="stagnation limit, critic ticks")
     parser.add_argument("--thresholds", type=Path, default=None,

@@ -16,6 +16,7 @@ import grpc
 import grpc.aio
 
 from orchestrator.metrics import RPC_SECONDS
+from trisystem import defaults
 from trisystem.v1 import (
     brain_pb2,
     brain_pb2_grpc,
@@ -46,9 +47,9 @@ R = TypeVar("R")
 class Endpoints:
     """Where the model servers listen (DESIGN.md §9 defaults)."""
 
-    brain: str = "127.0.0.1:8711"
-    cerebellum: str = "127.0.0.1:8712"
-    critic: str = "127.0.0.1:8713"
+    brain: str = defaults.address(defaults.BRAIN_PORT)
+    cerebellum: str = defaults.address(defaults.CEREBELLUM_PORT)
+    critic: str = defaults.address(defaults.CRITIC_PORT)
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from orchestrator.scheduler import Mode
+from trisystem import defaults
 
 __all__ = ["Mode", "TaskRequest", "TaskStatus", "TaskState", "RobotInfo", "RobotBusy", "UnknownRobot",
            "UnknownTask", "TERMINAL_STATES"]
@@ -60,7 +61,7 @@ class TaskRequest:
 
     instruction: str
     mode: Mode = Mode.TRI
-    robot: str = "twin0"
+    robot: str = defaults.ROBOT_ID
     scenario: str = "ordered"
     seed: int = 0
     time_limit_s: float | None = None

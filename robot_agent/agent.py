@@ -36,7 +36,7 @@ from robot_agent.buffer import ActionBuffer
 from robot_agent.link import AgentLinkClient, LinkConfig
 from robot_agent.robot import Robot
 from robot_agent.safety import ActionRejected, SafetyFilter
-from trisystem import codec
+from trisystem import codec, defaults
 from trisystem.v1 import agent_pb2
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ Report = agent_pb2.AgentReport
 class AgentConfig:
     """How the agent runs. ``control_hz`` defaults to the robot's."""
 
-    robot_id: str = "twin-0"
+    robot_id: str = defaults.ROBOT_ID
     robot_kind: str = "twin"
     link: LinkConfig = field(default_factory=LinkConfig)
     control_hz: float | None = None

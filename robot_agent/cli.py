@@ -15,6 +15,7 @@ from pathlib import Path
 from robot_agent.agent import Agent, AgentConfig
 from robot_agent.link import LinkConfig
 from robot_agent.robot import Robot
+from trisystem import defaults
 
 # robot kind -> "module:factory", the factory taking no arguments; imported only when chosen
 ROBOTS: dict[str, str] = {"twin": "robot_agent.twin.robot:TwinRobot"}
@@ -31,8 +32,9 @@ def make_robot(kind: str) -> Robot:
 def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Fill the ``agent`` command's parser."""
     parser.add_argument("--robot", default="twin", choices=sorted(ROBOTS), help="which robot to drive")
-    parser.add_argument("--orchestrator", default="127.0.0.1:8701", help="host:port of the agent link")
-    parser.add_argument("--robot-id", default="twin-0")
+    parser.add_argument("--orchestrator", default=defaults.address(defaults.LINK_PORT),
+                        help="host:port of the agent link")
+    parser.add_argument("--robot-id", default=defaults.ROBOT_ID)
     parser.add_argument("--capture-hz", type=float, default=20.0, help="upper bound of the camera upload rate")
     parser.add_argument("--jpeg-quality", type=int, default=None,
                         help="send JPEG frames of this quality instead of raw (for links between hosts)")

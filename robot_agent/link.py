@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import grpc
 
+from trisystem import defaults
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -29,7 +30,7 @@ MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 class LinkConfig:
     """Where to dial and how to retry."""
 
-    target: str = "127.0.0.1:8701"
+    target: str = defaults.address(defaults.LINK_PORT)
     backoff_initial_s: float = 0.2
     backoff_max_s: float = 5.0
     connect_timeout_s: float = 2.0

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from trisystem import defaults
+
 REPO = Path(__file__).resolve().parent.parent
 LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
 TOKEN_ENV = "TRISYSTEM_TOKEN"
@@ -51,16 +53,16 @@ class StackConfig:
     """Ports and backends of the local stack (DESIGN.md §9 defaults)."""
 
     host: str = "127.0.0.1"
-    http_port: int = 8700
-    link_port: int = 8701
-    brain_port: int = 8711
-    cerebellum_port: int = 8712
-    critic_port: int = 8713
+    http_port: int = defaults.HTTP_PORT
+    link_port: int = defaults.LINK_PORT
+    brain_port: int = defaults.BRAIN_PORT
+    cerebellum_port: int = defaults.CEREBELLUM_PORT
+    critic_port: int = defaults.CRITIC_PORT
     brain_backend: str = "oracle"
     cerebellum_backend: str = "scripted"
     critic_backend: str | None = None  # None: the learned critic if its checkpoint exists, else the oracle
     robot: str = "twin"
-    robot_id: str = "twin-0"
+    robot_id: str = defaults.ROBOT_ID
     home: Path = field(default_factory=home_dir)
     health_timeout_s: float = 180.0
     agent_log: Path | None = None  # the agent's per-tick JSON lines, if wanted
@@ -153,7 +155,7 @@ def free_ports(n: int, host: str = "127.0.0.1", with_metrics: int = 0) -> list[i
     out: list[int] = []
     while len(out) < n:
         p = rng.randrange(20000, 40000)
-        need = [p, p + 1000] if len(out) < with_metrics else [p]
+        need = [p, p + defaults.METRICS_OFFSET] if len(out) < with_metrics else [p]
         if p not in out and all(port_free(host, q) for q in need):
             out.append(p)
     return out
@@ -189,7 +191,7 @@ class Stack:
         def server(name: str, backend: str, port: int, extra: list[str]) -> Child:
             address = f"{c.host}:{port}"
             return Child(name, [*cli, "serve", name, "--backend", backend, "--host", c.host, "--port", str(port),
-                                "--metrics-port", str(port + 1000), *extra],
+                                "--metrics-port", str(port + defaults.METRICS_OFFSET), *extra],
                          lambda: grpc_serving(address), f"gRPC health SERVING on {address}")
 
         agent = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
@@ -222,7 +224,7 @@ class Stack:
         """Every port the stack listens on: gRPC and metrics of each server, the orchestrator's two."""
         c = self.config
         servers = (c.brain_port, c.cerebellum_port, c.critic_port)
-        return [*servers, *(p + 1000 for p in servers), c.http_port, c.link_port]
+        return [*servers, *(p + defaults.METRICS_OFFSET for p in servers), c.http_port, c.link_port]
 
     def start(self) -> None:
         """Spawn every child (all at once: the agent and the orchestrator redial until their peers are up).
@@ -439,12 +441,14 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="Critic backend (default: florence2 on models/critic/tiny if present, else oracle)")
     parser.add_argument("--brain-backend", default="oracle")
     parser.add_argument("--cerebellum-backend", default="scripted")
-    parser.add_argument("--robot-id", default="twin-0")
-    parser.add_argument("--http-port", type=int, default=8700, help="orchestrator panel, REST API, /metrics")
-    parser.add_argument("--link-port", type=int, default=8701, help="orchestrator AgentLink gRPC")
-    parser.add_argument("--brain-port", type=int, default=8711, help="(metrics on port + 1000, as for the others)")
-    parser.add_argument("--cerebellum-port", type=int, default=8712)
-    parser.add_argument("--critic-port", type=int, default=8713)
+    parser.add_argument("--robot-id", default=defaults.ROBOT_ID)
+    parser.add_argument("--http-port", type=int, default=defaults.HTTP_PORT,
+                        help="orchestrator panel, REST API, /metrics")
+    parser.add_argument("--link-port", type=int, default=defaults.LINK_PORT, help="orchestrator AgentLink gRPC")
+    parser.add_argument("--brain-port", type=int, default=defaults.BRAIN_PORT,
+                        help="(metrics on port + 1000, as for the others)")
+    parser.add_argument("--cerebellum-port", type=int, default=defaults.CEREBELLUM_PORT)
+    parser.add_argument("--critic-port", type=int, default=defaults.CRITIC_PORT)
     if name == "up":
         parser.set_defaults(func=_up)
         return

@@ -7,6 +7,7 @@ import grpc
 from services.brain.backend import BACKENDS, BrainBackend
 from services.common.requests import check_instruction, check_memory
 from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from trisystem import defaults
 from trisystem.v1 import brain_pb2, brain_pb2_grpc, common_pb2
 
 
@@ -40,6 +41,6 @@ SERVICE = ServiceDefinition(
     backend_type=BrainBackend,
     make_servicer=BrainServicer,
     add_servicer=brain_pb2_grpc.add_BrainServicer_to_server,
-    default_port=8711,
+    default_port=defaults.BRAIN_PORT,
     default_backend="oracle",
 )

@@ -8,6 +8,7 @@ import numpy as np
 from services.cerebellum.backend import BACKENDS, MAX_HORIZON, CerebellumBackend
 from services.common.requests import RequestError, check_subtask
 from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from trisystem import defaults
 from trisystem.codec import chunk_to_proto
 from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc, common_pb2
 
@@ -59,6 +60,6 @@ SERVICE = ServiceDefinition(
     backend_type=CerebellumBackend,
     make_servicer=CerebellumServicer,
     add_servicer=cerebellum_pb2_grpc.add_CerebellumServicer_to_server,
-    default_port=8712,
+    default_port=defaults.CEREBELLUM_PORT,
     default_backend="scripted",
 )

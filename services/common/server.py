@@ -33,7 +33,7 @@ from services.common.backend import Backend, Card, load_backend
 from services.common.executor import WorkerThread
 from services.common.metrics import ServerMetrics
 from services.common.requests import ROBOT_CAMERAS, decode_observation
-from trisystem import vocabulary
+from trisystem import defaults, vocabulary
 from trisystem.v1 import common_pb2
 from trisystem.vocabulary import Vocabulary
 
@@ -194,7 +194,8 @@ class ModelServer:
         if self.port == 0:
             raise OSError(f"{self.service.name}: cannot listen on {address}")
         if cfg.metrics:
-            wanted = cfg.metrics_port if cfg.metrics_port is not None else (cfg.port + 1000 if cfg.port else 0)
+            wanted = cfg.metrics_port if cfg.metrics_port is not None else (
+                cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
             try:
                 self.metrics_port = self.metrics.start_http(cfg.host, wanted)
             except OSError as e:

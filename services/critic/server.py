@@ -7,6 +7,7 @@ import grpc
 from services.common.requests import check_subtask
 from services.common.server import ModelClock, ModelServer, ServiceDefinition
 from services.critic.backend import BACKENDS, CriticBackend, Verdict
+from trisystem import defaults
 from trisystem.v1 import common_pb2, critic_pb2, critic_pb2_grpc
 
 _KINDS = {
@@ -59,6 +60,6 @@ SERVICE = ServiceDefinition(
     backend_type=CriticBackend,
     make_servicer=CriticServicer,
     add_servicer=critic_pb2_grpc.add_CriticServicer_to_server,
-    default_port=8713,
+    default_port=defaults.CRITIC_PORT,
     default_backend="oracle",
 )

@@ -1,0 +1,15 @@
+"""The loopback defaults of a local stack (DESIGN.md §9), in one place; every one can be overridden."""
+
+HOST = "127.0.0.1"
+HTTP_PORT = 8700  # orchestrator: panel, REST API, /metrics
+LINK_PORT = 8701  # orchestrator: AgentLink gRPC, dialled by the robot agents
+BRAIN_PORT = 8711
+CEREBELLUM_PORT = 8712
+CRITIC_PORT = 8713
+METRICS_OFFSET = 1000  # a model server's /metrics listens on its port + 1000
+ROBOT_ID = "twin-0"  # the robot of a local twin stack
+
+
+def address(port: int, host: str = HOST) -> str:
+    """``host:port``."""
+    return f"{host}:{port}"
