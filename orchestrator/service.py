@@ -20,10 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import grpc
 import grpc.aio
-import numpy as np
 
 from orchestrator import metrics
 from orchestrator.clients import MAX_MESSAGE_BYTES, Deadlines, Endpoints, ModelClients
@@ -33,7 +31,7 @@ from orchestrator.recorder import FrameSink, RunRecorder
 from orchestrator.scheduler import Scheduler, SchedulerConfig
 from orchestrator.session import HEAD_CAMERA, Session, SessionConfig
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
-from trisystem import codec, vocabulary
+from trisystem import codec, defaults, vocabulary
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 JPEG_QUALITY = 85
@@ -76,7 +74,7 @@ class Orchestrator:
         self.link_port: int | None = None
 
     # ----------------------------------------------------------------------------------------------- process
-    async def start(self, host: str = "127.0.0.1", port: int = 8701) -> int:
+    async def start(self, host: str = "127.0.0.1", port: int = defaults.LINK_PORT) -> int:
         """Open the model-server channels and serve AgentLink on ``host:port`` (0 picks a port); the bound port."""
         self._clients = ModelClients(self.config.endpoints, self.config.deadlines)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
@@ -173,14 +171,9 @@ class Orchestrator:
             jpeg = bytes(image.jpeg)
         else:
             try:
-                frame = codec.image_from_proto(image)
+                jpeg = codec.image_to_proto(HEAD_CAMERA, codec.image_from_proto(image), jpeg_quality=JPEG_QUALITY).jpeg
             except codec.CodecError:
                 return None
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR),
-                                   [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            if not ok:
-                return None
-            jpeg = np.asarray(buf).tobytes()
         self._jpeg_cache[robot] = (int(obs.seq), jpeg)
         return jpeg
 
