@@ -10,29 +10,22 @@ from robot_agent.robot import RobotObservation
 from robot_agent.twin.task import next_subtask
 from services.brain.backend import BrainBackend
 from services.common.backend import Card
-from services.common.options import check_known, get_bool
-from services.common.twin import require_privileged, warmup_observation
-from trisystem import vocabulary
+from services.common.options import get_bool
+from services.common.twin import TwinBackend, require_privileged
 
 
-class OracleBrain(BrainBackend):
+class OracleBrain(TwinBackend, BrainBackend):
     """g_t from privileged truth; reads_privileged is set on its card."""
 
     name = "oracle"
+    known_options = ("arm_explicit", "task")
 
     def __init__(self, options: dict[str, str] | None = None) -> None:
         super().__init__(options)
-        check_known(self.options, ("arm_explicit", "task"), self.name)
         self.arm_explicit = get_bool(self.options, "arm_explicit", False)
-        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
-        self._warmup_obs: RobotObservation | None = None
-
-    def load(self) -> None:
-        self._warmup_obs = warmup_observation()  # builds the twin scene once: nothing else to load
 
     def warmup(self) -> None:
-        assert self._warmup_obs is not None, "load() first"
-        self.plan(self._warmup_obs, self.vocab.instruction, "")
+        self.plan(self.warmup_obs, self.vocab.instruction, "")
 
     def card(self) -> Card:
         return Card(backend=self.name, cameras=(), reads_privileged=True, task=self.vocab.task,

@@ -16,34 +16,30 @@ from robot_agent.twin.scene import CONTROL_HZ
 from robot_agent.twin.task import next_subtask
 from services.cerebellum.backend import DEFAULT_HORIZON, MAX_HORIZON, CerebellumBackend
 from services.common.backend import Card
-from services.common.options import check_known, get_int
-from services.common.twin import require_privileged, warmup_observation
-from trisystem import vocabulary
+from services.common.options import get_int
+from services.common.twin import TwinBackend, require_privileged
 
 
-class ScriptedCerebellum(CerebellumBackend):
+class ScriptedCerebellum(TwinBackend, CerebellumBackend):
     """A_t from the expert planner on privileged truth; reads_privileged is set on its card."""
 
     name = "scripted"
+    known_options = ("horizon", "task")
 
     def __init__(self, options: dict[str, str] | None = None) -> None:
         super().__init__(options)
-        check_known(self.options, ("horizon", "task"), self.name)
         self.horizon = get_int(self.options, "horizon", DEFAULT_HORIZON, minimum=1)
         if self.horizon > MAX_HORIZON:
             raise ValueError(f"option horizon={self.horizon}: at most {MAX_HORIZON}")
-        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
         self._planner: ExpertPlanner | None = None
-        self._warmup_obs: RobotObservation | None = None
 
     def load(self) -> None:
         self._planner = ExpertPlanner(vocab=self.vocab)  # the arms-only IK model
-        self._warmup_obs = warmup_observation()
+        super().load()
 
     def warmup(self) -> None:
-        assert self._warmup_obs is not None, "load() first"
         for s in self.vocab.subtasks:
-            self.act(self._warmup_obs, s.text, self.horizon)
+            self.act(self.warmup_obs, s.text, self.horizon)
 
     def card(self) -> Card:
         return Card(backend=self.name, cameras=(), horizon=self.horizon, reads_privileged=True, task=self.vocab.task,

@@ -7,6 +7,32 @@ privileged truth (DESIGN.md §2).
 from __future__ import annotations
 
 from robot_agent.robot import PrivilegedTruth, RobotObservation
+from services.common.backend import Backend
+from services.common.options import check_known
+from trisystem import vocabulary
+
+
+class TwinBackend(Backend):
+    """Base of the oracle/scripted backends: checks the options it knows, loads the task vocabulary (option
+    ``task``), and on ``load`` builds a real twin observation that ``warmup`` runs the backend on."""
+
+    known_options: tuple[str, ...] = ("task",)
+
+    def __init__(self, options: dict[str, str] | None = None) -> None:
+        super().__init__(options)
+        check_known(self.options, self.known_options, self.name)
+        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
+        self._warmup_obs: RobotObservation | None = None
+
+    def load(self) -> None:
+        self._warmup_obs = warmup_observation()  # builds the twin scene once
+
+    @property
+    def warmup_obs(self) -> RobotObservation:
+        """The warm-up observation; ``load()`` first."""
+        if self._warmup_obs is None:
+            raise RuntimeError(f"{self.name}: load() before warmup()")
+        return self._warmup_obs
 
 
 def require_privileged(obs: RobotObservation, who: str) -> PrivilegedTruth:
