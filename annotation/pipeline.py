@@ -85,17 +85,23 @@ def refine_boundaries(segments: list[Segment], frames_at: FramesAt, backend: Ret
     over to the next (a release, then a retreat that still belongs to the old subtask); the minimum gap keeps the
     proposal from offering the exact frame. The search stays inside the two segments' interiors.
     """
+    windows = {i: list(range(max(segments[i - 1].start + 1, segments[i].start - window),
+                             min(segments[i].end - 1, segments[i].start + window) + 1, stride))
+               for i in range(1, len(segments))}
+    frames = sorted({t for ts in windows.values() for t in ts})
+    if not frames:
+        return list(segments)
+    labels = sorted({s.label for s in segments})
+    # every window's frames decoded and scored in one pass: decoding the videos is the expensive part
+    scores = dict(zip(frames, backend.score(frames_at(frames), labels), strict=True))
     out = list(segments)
-    for i in range(1, len(out)):
+    for i, ts in windows.items():
         a, b = out[i - 1], out[i]
-        lo = max(a.start + 1, b.start - window)
-        hi = min(b.end - 1, b.start + window)
-        ts = list(range(lo, hi + 1, stride))
+        ts = [t for t in ts if t > a.start]  # the previous boundary may have moved into this window
         if len(ts) < 2:
             continue
-        s = backend.score(frames_at(ts), [a.label, b.label])
-        margin = s[:, 0] - s[:, 1]  # > 0: looks like A
-        # gain of splitting before ts[k]: A-evidence before it plus B-evidence from it on
+        margin = np.array([scores[t][labels.index(a.label)] - scores[t][labels.index(b.label)] for t in ts])
+        # gain of splitting before ts[k]: A-evidence before it plus B-evidence from it on (margin > 0: looks like A)
         gain = [margin[:k].sum() - margin[k:].sum() for k in range(len(ts) + 1)]
         k = int(np.argmax(gain))
         split = ts[k] if k < len(ts) else min(ts[-1] + stride, b.end - 1)
