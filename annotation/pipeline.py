@@ -9,8 +9,9 @@ import numpy as np
 
 from annotation.keyframes import Candidate, KeyframeConfig, propose_keyframes
 from annotation.kinematics import ee_paths, grippers
-from annotation.retrieval import CAMERAS, RetrievalBackend
+from annotation.retrieval import RetrievalBackend
 from annotation.segments import Segment, merge_labels, to_frames
+from trisystem.views import CAMERAS
 
 FramesAt = Callable[[Sequence[int]], list[dict[str, np.ndarray]]]
 

@@ -13,15 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
-
-
-def tile_views(views: dict[str, np.ndarray], cameras: Sequence[str] = CAMERAS) -> np.ndarray:
-    """The cameras side by side in one H x (W * n) x 3 image: most VLM processors take one image per prompt."""
-    missing = [c for c in cameras if c not in views]
-    if missing:
-        raise ValueError(f"views lack cameras {missing}")
-    return np.concatenate([views[c] for c in cameras], axis=1)
+from trisystem.views import CAMERAS, tile_views
 
 
 class RetrievalBackend(abc.ABC):

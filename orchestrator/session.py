@@ -86,6 +86,11 @@ class _EpisodeOver(Exception):
         self.reason = reason
 
 
+def _sim_time(obs: common_pb2.Observation | None) -> float | None:
+    """The twin's simulation time of an observation (seconds since the episode start); None off the twin."""
+    return float(obs.privileged.sim_time) if obs is not None and obs.HasField("privileged") else None
+
+
 def verdict_from_proto(msg: critic_pb2.Verdict) -> Verdict:
     """The Critic's wire verdict as the scheduler's ``Verdict``; ``ValueError`` for an unset kind."""
     kind = _VERDICT_KINDS.get(msg.kind)
@@ -185,18 +190,19 @@ class Session:
         latest = self.link.latest
         if latest is not None and latest.HasField("privileged"):
             self.status.twin_success = bool(latest.privileged.task_success)
-        self.status.ended_at = time.time()
+        ended_at = time.time()
         self.status.reason = reason
         self._event("episode_end", outcome=state, reason=reason, twin_success=self.status.twin_success)
-        summary = self.summary()
+        summary = self.summary(ended_at)
         summary["outcome"] = state
         await asyncio.to_thread(self.recorder.finish, summary)  # the video encoder and the timeline take a while
+        # ended_at only now: a degraded task counts as done once it has one, and its run folder must be complete
+        self.status.ended_at = ended_at
         self._set_state(state)
 
-    def summary(self) -> dict[str, Any]:
-        """The content of ``summary.json``."""
-        latest = self.link.latest
-        sim_time = float(latest.privileged.sim_time) if latest is not None and latest.HasField("privileged") else None
+    def summary(self, ended_at: float | None = None) -> dict[str, Any]:
+        """The content of ``summary.json`` (``ended_at``: when the episode ended, if it has)."""
+        sim_time = _sim_time(self.link.latest)
         hz = float(self.link.hello.control_hz) or None
         return {
             "task": self.status.id, "robot": self.robot, "instruction": self.status.instruction,
@@ -209,8 +215,8 @@ class Session:
             "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
             "chunks_discarded": dict(self.chunks_discarded), "final_epoch": self.epoch,
             "degraded": list(self.degraded),
-            "started_at": self.status.started_at, "ended_at": self.status.ended_at,
-            "duration_s": (self.status.ended_at or time.time()) - (self.status.started_at or time.time()),
+            "started_at": self.status.started_at, "ended_at": ended_at,
+            "duration_s": (ended_at or time.time()) - (self.status.started_at or time.time()),
             "sim_time_s": sim_time, "steps": round(sim_time * hz) if sim_time is not None and hz else None,
         }
 
@@ -314,7 +320,8 @@ class Session:
             metrics.CRITIC_EVALUATIONS.labels(robot=self.robot).inc()
             stale = epoch != self.epoch or subtask != self.scheduler.subtask or self._planning
             self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
-                        epoch=epoch, subtask=subtask, seq=obs.seq, latency=timed.seconds, dropped=stale)
+                        epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=_sim_time(obs), latency=timed.seconds,
+                        dropped=stale)
             if stale:  # computed for a plan that no longer runs (DESIGN §2)
                 self.verdicts_dropped += 1
                 continue
@@ -334,7 +341,7 @@ class Session:
             self.status.preemptions[decision.trigger] = self.status.preemptions.get(decision.trigger, 0) + 1
             metrics.PREEMPTIONS.labels(robot=self.robot, reason=decision.trigger).inc()
             self._event("trigger", trigger=decision.trigger, memory=decision.memory, reset=decision.reset_robot,
-                        subtask=self.scheduler.subtask, epoch=self.epoch)
+                        subtask=self.scheduler.subtask, epoch=self.epoch, sim_time=_sim_time(self.link.latest))
             self._bump_epoch(f"preemption: {decision.trigger}")
             if decision.reset_robot:
                 await self._reset_robot()

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+from trisystem.views import CAMERAS
+
 HORIZON = 50
 ACTION_DIM = 14
 

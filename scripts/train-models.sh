@@ -1,29 +1,56 @@
 #!/usr/bin/env bash
 # Reproduces the twin models of models/MANIFEST.json (`make models`): records the twin datasets, trains the
 # Critic (tiny recipe) and the annotation retrieval model, calibrates and evaluates them, exports the checkpoints.
-# Hours of CPU on 2 cores: collection is ~0.5-3 min per rendered episode, Critic training ~35 min per 9 epochs.
+# Stages: `collect`, `critic`, `annotation`, or `all` (default). Hours of CPU on 2 cores: collection runs two
+# recorders side by side (~45 s per rendered episode each), Critic training ~3 min per epoch on 100 episodes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/trisystem
 DATA=${DATA:-data/models}
 export MUJOCO_GL=egl
 
-collect() {  # collect DIR SEED FAULTS: one episode of every scenario, appended
+collect() {  # collect DIR SCENARIO SEED FAULTS: one episode, appended (the dataset is complete after every call)
   local app=""
   [ -f "$1/meta/info.json" ] && app="--append"
-  $T twin collect --scenario all --episodes 1 --seed-start "$2" --faults "$3" --out "$1" $app --no-progress
+  $T twin collect --scenario "$2" --episodes 1 --seed-start "$3" --faults "$4" --out "$1" $app --no-progress
 }
-for seed in 0 1 20 40 41 60 61; do collect "$DATA/train" "$seed" 0.5; done
-for seed in 1000 1001; do collect "$DATA/eval" "$seed" 0.3; done
+recorder() {  # recorder DIR SEED...: every scenario for each seed, plus a second Fallen layout (the <aci> examples)
+  local dir=$1; shift
+  for seed in "$@"; do
+    for sc in fallen ordered scattered left_cup; do collect "$dir" "$sc" "$seed" 0.5; done
+    collect "$dir" fallen $((seed + 500)) 0.5
+  done
+}
 
-$T critic train --recipe tiny --data "$DATA/train" --out "$DATA/critic" --frame-stride 2 --epochs 9 \
-  --aci-oversample 2 --val-fraction 0.15 --seed 0
-$T critic calibrate --checkpoint "$DATA/critic" --data "$DATA/train"
-$T critic eval --checkpoint "$DATA/critic" --data "$DATA/eval" --json "$DATA/critic-eval.json"
-$T critic export --checkpoint "$DATA/critic" --out models/critic/tiny-dev --dtype float16
-cp "$DATA/critic-eval.json" models/critic/tiny-dev/eval.json
-cp "$DATA/critic-eval.png" models/critic/tiny-dev/eval.png
+stage_collect() {
+  recorder "$DATA/train_a" $(seq 100 2 117) &
+  recorder "$DATA/train_b" $(seq 101 2 117) &
+  for seed in 1000 1001; do
+    for sc in fallen ordered scattered left_cup; do collect "$DATA/eval" "$sc" "$seed" 0.3; done
+  done &
+  wait
+}
 
-$T annotate train --data "$DATA/train" --out models/annotation/retrieval
-$T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
+stage_critic() {
+  $T critic train --recipe tiny --data "$DATA/train_a" "$DATA/train_b" --out "$DATA/critic" --frame-stride 3 \
+    --epochs 12 --aci-oversample 4 --val-fraction 0.1 --seed 0
+  $T critic calibrate --checkpoint "$DATA/critic" --data "$DATA/train_a" "$DATA/train_b"
+  $T critic eval --checkpoint "$DATA/critic" --data "$DATA/eval" --json "$DATA/critic-eval.json"
+  $T critic export --checkpoint "$DATA/critic" --out models/critic/tiny --dtype float16
+  cp "$DATA/critic-eval.json" models/critic/tiny/eval.json
+  cp "$DATA/critic-eval.png" models/critic/tiny/eval.png
+}
+
+stage_annotation() {
+  $T annotate train --data "$DATA/train_a" --data "$DATA/train_b" --out models/annotation/retrieval
+  $T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
+}
+
+case "${1:-all}" in
+  collect) stage_collect ;;
+  critic) stage_critic ;;
+  annotation) stage_annotation ;;
+  all) stage_collect; stage_critic; stage_annotation ;;
+  *) echo "usage: $0 [collect|critic|annotation|all]" >&2; exit 2 ;;
+esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"

@@ -23,13 +23,13 @@ import numpy as np
 
 from robot_agent.robot import RobotSpec
 from robot_agent.twin import tableware
+from trisystem.views import CAMERAS
 
 ARMS = ("left", "right")
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 # Arm bases on the table's front edge, 0.5 m apart, both facing +y.
 ARM_BASES = {"left": (-0.25, 0.0, 0.0), "right": (0.25, 0.0, 0.0)}
 ARM_YAW = math.pi / 2
-CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
 # Gripper normalization (action and state): g = (q_finger - FINGER_CLOSED) / (FINGER_OPEN - FINGER_CLOSED),
 # 0 = fingers together, 1 = fully open (~7 cm between the pads); q_finger is the left finger's slide (m).

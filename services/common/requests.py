@@ -10,6 +10,7 @@ from robot_agent.robot import RobotObservation
 from services.common.backend import Card
 from trisystem.codec import frames_by_camera, observation_from_proto
 from trisystem.v1 import common_pb2
+from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
 
 
@@ -18,7 +19,7 @@ class RequestError(ValueError):
 
 
 # The robot's cameras (robot_agent.robot.RobotSpec); a frame from any other camera is malformed.
-ROBOT_CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+ROBOT_CAMERAS = CAMERAS
 
 
 def decode_observation(request: object, card: Card, robot_cameras: tuple[str, ...] = ROBOT_CAMERAS

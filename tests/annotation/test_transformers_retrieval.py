@@ -5,10 +5,11 @@ import pytest
 import torch
 from transformers import CLIPImageProcessor, Florence2ForConditionalGeneration, Florence2Processor
 
-from annotation.retrieval import CAMERAS, TransformersRetrieval, tile_views
+from annotation.retrieval import TransformersRetrieval
 from services.critic.learned.model import florence2_config, get_recipe, num_image_tokens
 from services.critic.learned.tokenizer import IMAGE_TOKEN, build_tokenizer
 from trisystem import vocabulary
+from trisystem.views import CAMERAS, tile_views
 
 PROMPT = "Which subtask is the robot doing?"
 TEXTS = [s.text for s in vocabulary.load().subtasks]

@@ -81,10 +81,10 @@ def test_base_recipe_builds_from_config_and_trains_one_step():
 
 def test_bad_inputs_are_named():
     critic = M.build(M.get_recipe("tiny", view_size=32))
-    with pytest.raises(ValueError, match="lacks camera"):
+    with pytest.raises(ValueError, match="lack camera"):
         critic.tile({"cam_high": np.zeros((32, 32, 3), np.uint8)})
     with pytest.raises(ValueError, match="uint8"):
-        M.tile_views([np.zeros((32, 32, 3), np.float32)] * 3, 32)
+        critic.tile({c: np.zeros((32, 32, 3), np.float32) for c in critic.recipe.cameras})
     with pytest.raises(ValueError, match="not a bin"):
         critic.target_ids(["hello"])
     with pytest.raises(ValueError, match="unknown recipe"):

@@ -72,7 +72,7 @@ def test_florence2_backend_answers(checkpoint):
     assert isinstance(v, Verdict) and v.kind in ("progress", "anomaly", "no_verdict")
     with pytest.raises(ValueError, match="not in the"):
         backend.evaluate(obs, "juggle the plates")
-    with pytest.raises(ValueError, match="lacks camera"):
+    with pytest.raises(ValueError, match="lack camera"):
         backend.evaluate(RobotObservation(images={}, state=np.zeros(14, np.float32)), "pick and place the cup")
 
 

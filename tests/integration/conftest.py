@@ -8,6 +8,7 @@ import json
 import secrets
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,17 +77,18 @@ class Episode:
         return [t.epoch for t in self.ticks if not t.held]
 
 
-@pytest.fixture(scope="module")
-def runtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runtime]:
-    pytest.importorskip("robot_agent.twin.robot", reason="the twin robot is not built yet")
+@contextmanager
+def running_stack(home: Path, critic_backend: str | None) -> Iterator[Runtime]:
+    """The stack with ``critic_backend`` (None: the launcher's default, the learned Critic when committed) and an
+    in-process agent on the twin."""
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.cli import make_robot
     from robot_agent.link import LinkConfig
 
     brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
     config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
-                         critic_port=critic, critic_backend="oracle", robot_id=ROBOT_ID, with_agent=False,
-                         home=tmp_path_factory.mktemp("home"), health_timeout_s=120)
+                         critic_port=critic, critic_backend=critic_backend, robot_id=ROBOT_ID, with_agent=False,
+                         home=home, health_timeout_s=120)
     token = secrets.token_urlsafe(24)
     stack = Stack(config, token)
     stack.start()
@@ -107,3 +109,22 @@ def runtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runtime]:
         if robot is not None:
             robot.close()
         stack.stop()
+
+
+@pytest.fixture(scope="module")
+def runtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runtime]:
+    """The stack with the oracle Critic: tests of the runtime itself, independent of a learned model."""
+    pytest.importorskip("robot_agent.twin.robot", reason="the twin robot is not built yet")
+    with running_stack(tmp_path_factory.mktemp("home"), "oracle") as rt:
+        yield rt
+
+
+@pytest.fixture(scope="module")
+def learned_runtime(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runtime]:
+    """The stack as the launcher starts it by default: the committed learned Critic (florence2 backend)."""
+    from trisystem.launcher import LEARNED_CRITIC
+
+    assert LEARNED_CRITIC.is_dir(), f"the committed Critic checkpoint {LEARNED_CRITIC} is missing"
+    with running_stack(tmp_path_factory.mktemp("home"), None) as rt:
+        assert rt.config.critic()[0] == "florence2"
+        yield rt

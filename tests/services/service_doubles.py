@@ -21,8 +21,7 @@ from trisystem import vocabulary
 from trisystem.codec import image_to_proto, observation_to_proto, tensor_to_proto
 from trisystem.progress import BINS, bin_to_value
 from trisystem.v1 import common_pb2
-
-CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+from trisystem.views import CAMERAS
 
 
 class FirstSubtaskBrain(BrainBackend):

@@ -14,6 +14,7 @@ import torch
 
 from services.critic.learned import model as M
 from services.critic.learned.decoding import predict
+from trisystem.views import CAMERAS, tile_views
 
 SUBTASK = "pick and place the cup"
 
@@ -52,14 +53,14 @@ def run(n: int = 50) -> dict[str, object]:
     torch.set_num_threads(1)
     try:
         rng = np.random.default_rng(0)
-        frames = {c: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in M.CAMERAS}
+        frames = {c: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in CAMERAS}
         row = M.build(M.TINY)
         results: dict[str, object] = {"recipe": "tiny", "parameters": row.num_parameters(), "threads": 1}
         v = M.TINY.view_size
         results[f"row_{v}x{3 * v}"] = {**_time(lambda: predict(row, row.tile(frames)[None], [SUBTASK]), n),
                                  "image_tokens": row.n_image_tokens}
         grid = M.build(dataclasses.replace(M.TINY, view_size=2 * v, cameras=("cam_high",)))
-        views = [M.tile_views([frames[c]], v) for c in M.CAMERAS]
+        views = [tile_views(frames, (c,), v, M.TINY.crops) for c in CAMERAS]
         tile = np.concatenate([np.concatenate(views[:2], 1), np.concatenate([views[2], np.zeros_like(views[2])], 1)])
         results[f"grid_{2 * v}x{2 * v}"] = {**_time(lambda: predict(grid, tile[None], [SUBTASK]), n),
                                    "image_tokens": grid.n_image_tokens}

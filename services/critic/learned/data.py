@@ -2,15 +2,15 @@
 
 Segments come from a per-frame subtask column chosen by ``source``: ``"gt"`` reads ``subtask_gt`` (the twin's
 truth), ``"auto"`` reads ``subtask_auto`` (the annotation pipeline); both go through ``labels.find_segments``.
-Anomaly flags are always ``anomaly_gt``. Frames are decoded once, tiled for the model (``model.tile_views``) and kept
-in a uint8 ``.npy`` cache (memory-mapped) so that training epochs and resumed runs do not decode video again.
+Anomaly flags are always ``anomaly_gt``. Frames are decoded once, tiled for the model (``trisystem.views``) and
+kept in a uint8 ``.npy`` cache (memory-mapped) so that training epochs and resumed runs do not decode video again.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,9 +27,9 @@ from services.critic.learned.labels import (
     lmax_per_subtask,
     segment_labels,
 )
-from services.critic.learned.model import tile_views
 from trisystem import vocabulary
 from trisystem.progress import ANOMALY_TOKEN
+from trisystem.views import Box, tile_views
 
 
 @dataclass(frozen=True)
@@ -186,14 +186,15 @@ def corpus_lmax(ds: DatasetUnion, train: Sequence[int], source: str, config: Lab
     return lmax_per_subtask([s for ss in segs.values() for s in ss], config)
 
 
-def episode_tiles(ds: DatasetUnion, index: int, cameras: Sequence[str], view_size: int) -> Iterator[np.ndarray]:
-    """The episode's frames, each camera decoded in lockstep and tiled for the model."""
+def episode_tiles(ds: DatasetUnion, index: int, cameras: Sequence[str], view_size: int,
+                  crops: Mapping[str, Box] | None = None) -> Iterator[np.ndarray]:
+    """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
     missing = [c for c in cameras if c not in ds.cameras]
     if missing:
         raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
     streams = [ds.iter_frames(index, c) for c in cameras]
     for views in zip(*streams, strict=True):
-        yield tile_views(list(views), view_size)
+        yield tile_views(dict(zip(cameras, views, strict=True)), cameras, view_size, crops)
 
 
 @dataclass
@@ -235,14 +236,16 @@ def select_frames(labels: Sequence[EpisodeLabels], stride: int) -> list[tuple[in
 
 
 def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, cameras: Sequence[str],
-                    view_size: int, cache_dir: Path, progress: bool = True) -> FrameSet:
+                    view_size: int, cache_dir: Path, progress: bool = True,
+                    crops: Mapping[str, Box] | None = None) -> FrameSet:
     """Decode, tile and cache the selected frames (reusing a cache made from the same inputs)."""
     picks = select_frames(labels, stride)
     if not picks:
         raise ValueError(f"no labeled frames in {ds.root} (no subtask segments?)")
     frames = sorted({(e, f) for e, f, _, _ in picks})
     row_of = {ef: r for r, ef in enumerate(frames)}
-    key = hashlib.sha256(json.dumps([ds.key(), frames, list(cameras), view_size]).encode()).hexdigest()
+    inputs = [ds.key(), frames, list(cameras), view_size, sorted((crops or {}).items())]
+    key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
     cache_dir.mkdir(parents=True, exist_ok=True)
     path = cache_dir / f"tiles-{key[:16]}.npy"
     shape = (len(frames), view_size, view_size * len(cameras), 3)
@@ -258,7 +261,7 @@ def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: i
 
             it = tqdm(it, total=len(wanted), desc="decoding episodes", unit="ep")
         for e, rows in it:
-            for f, tile in enumerate(episode_tiles(ds, e, cameras, view_size)):
+            for f, tile in enumerate(episode_tiles(ds, e, cameras, view_size, crops)):
                 if f in rows:
                     arr[rows[f]] = tile
         arr.flush()

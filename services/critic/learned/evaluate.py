@@ -70,7 +70,8 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
                 value[f] = r.verdict.value
         buf.clear()
 
-    for f, tile in enumerate(D.episode_tiles(ds, el.index, critic.recipe.cameras, critic.recipe.view_size)):
+    for f, tile in enumerate(D.episode_tiles(ds, el.index, critic.recipe.cameras, critic.recipe.view_size,
+                                             critic.recipe.crops)):
         if el.subtask[f]:
             buf.append((f, -1, tile))
         buf.extend((f, o, tile) for o in extra.get(f, []))

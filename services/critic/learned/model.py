@@ -1,7 +1,8 @@
 """The Critic model: Florence-2 through transformers' native classes, built from a config (no hub), in two recipes.
 
-How the three cameras enter the model: each view is resized to ``view_size``² and the views are tiled side by side,
-in the fixed order ``cam_high | cam_left_wrist | cam_right_wrist``, into one ``view_size x 3*view_size`` image. That
+How the three cameras enter the model: each view is cropped (the recipe's ``crops``; ``tiny`` cuts the top camera's
+wall, ``trisystem.views.TABLE_CROPS``), resized to ``view_size``² and the views are tiled side by side, in the fixed
+order ``cam_high | cam_left_wrist | cam_right_wrist``, into one ``view_size x 3*view_size`` image. That
 keeps Florence-2's single-image path untouched (one DaViT pass, one set of image tokens, the learned 2-D position
 embedding tells the views apart) with one vision pass. The alternatives (a 2x2 grid, three separate passes with
 concatenated tokens) are timed by ``services/critic/learned/bench.py``; figures in ``README.md``.
@@ -26,7 +27,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from transformers import (
@@ -40,8 +40,8 @@ from transformers import (
 
 from services.critic.backend import PROMPT
 from services.critic.learned.tokenizer import add_critic_tokens, build_tokenizer, image_token_id, verdict_tokens
+from trisystem.views import CAMERAS, TABLE_CROPS, Box, check_box, tile_views
 
-CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 IMAGE_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)  # Florence-2's (ImageNet) normalization
 IMAGE_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
@@ -73,6 +73,7 @@ class Recipe:
     text: dict[str, Any]
     train: TrainConfig = field(default_factory=TrainConfig)
     cameras: tuple[str, ...] = CAMERAS
+    crops: dict[str, Box] = field(default_factory=dict)  # per camera, kept before resizing (trisystem.views)
     tie_embeddings: bool = True
     # std of the language model's initial weights when built from scratch; None keeps transformers' 0.02. A 2-layer
     # BART at 0.02 sits for hundreds of steps on a plateau where cross-attention ignores the image tokens (measured
@@ -88,6 +89,7 @@ class Recipe:
         raw = dict(raw)
         raw["train"] = TrainConfig(**raw.get("train", {}))
         raw["cameras"] = tuple(raw.get("cameras", CAMERAS))
+        raw["crops"] = {c: check_box(b) for c, b in raw.get("crops", {}).items()}
         return Recipe(**raw)
 
 
@@ -100,6 +102,7 @@ TINY = Recipe(
               encoder_ffn_dim=256, decoder_ffn_dim=256, max_position_embeddings=128, dropout=0.0,
               attention_dropout=0.0, activation_dropout=0.0),
     train=TrainConfig(bin_sigma=1.5),
+    crops=TABLE_CROPS,
     tie_embeddings=False,
     text_init_std=0.08,
 )
@@ -168,11 +171,8 @@ class CriticModel:
 
     # --- inputs -------------------------------------------------------------------------------------------------
     def tile(self, images: dict[str, np.ndarray]) -> np.ndarray:
-        """The three camera frames resized and tiled into one ``view x 3*view`` uint8 RGB image."""
-        missing = [c for c in self.recipe.cameras if c not in images]
-        if missing:
-            raise ValueError(f"observation lacks camera(s) {missing}; has {sorted(images)}")
-        return tile_views([images[c] for c in self.recipe.cameras], self.recipe.view_size)
+        """The three camera frames cropped, resized and tiled into one ``view x 3*view`` uint8 RGB image."""
+        return tile_views(images, self.recipe.cameras, self.recipe.view_size, self.recipe.crops)
 
     def prompt_ids(self, subtask: str) -> list[int]:
         """Encoder input ids for ``subtask``: image placeholders, then the tokenized prompt."""
@@ -220,16 +220,6 @@ class CriticModel:
         self.tokenizer.save_pretrained(out)
         meta = {"recipe": self.recipe.to_json(), **(extra or {})}
         (out / "critic.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-
-
-def tile_views(views: list[np.ndarray], size: int) -> np.ndarray:
-    """Resize each HxWx3 uint8 view to ``size``² (area filter) and put them side by side."""
-    out = []
-    for v in views:
-        if v.ndim != 3 or v.shape[2] != 3 or v.dtype != np.uint8:
-            raise ValueError(f"camera frame must be HxWx3 uint8, got {v.shape} {v.dtype}")
-        out.append(v if v.shape[:2] == (size, size) else cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA))
-    return np.concatenate(out, axis=1)
 
 
 def to_pixels(tiles: np.ndarray) -> torch.Tensor:

@@ -149,9 +149,9 @@ def train(args: TrainArgs) -> dict[str, Any]:
     tr_labels = [el for el in labels if el.index in set(train_eps)]
     va_labels = [el for el in labels if el.index in set(val_eps)]
     train_fs = D.build_frame_set(ds, tr_labels, cfg.frame_stride, args.recipe.cameras, args.recipe.view_size,
-                                 cache, args.progress)
+                                 cache, args.progress, args.recipe.crops)
     val_fs = D.build_frame_set(ds, va_labels, max(1, cfg.frame_stride), args.recipe.cameras,
-                               args.recipe.view_size, cache, args.progress) if va_labels else None
+                               args.recipe.view_size, cache, args.progress, args.recipe.crops) if va_labels else None
 
     critic = M.load(out) if resuming else M.build(args.recipe, seed=args.seed)
     critic.model.train()
