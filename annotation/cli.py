@@ -69,25 +69,27 @@ def _config(args: argparse.Namespace):
 
 def _train(args: argparse.Namespace) -> int:
     import torch
+    from tqdm import tqdm
 
-    from annotation.dual_encoder import DualEncoderConfig, train
+    from annotation.dual_encoder import DualEncoderConfig, preprocess, train
+    from annotation.pipeline import video_sampler
     from robot_agent.twin.recording import LeRobotDataset
 
     torch.set_num_threads(1)
     config = DualEncoderConfig(epochs=args.epochs, seed=args.seed)
     rng = np.random.default_rng(args.seed)
-    samples = []
-    for ds, ep in ((d, e) for d in map(LeRobotDataset, args.data) for e in d):
-        labels = [_base(x) for x in ep.subtask()]
-        frames = [t for t, x in enumerate(labels) if x]
-        pick = set(rng.choice(frames, size=min(config.frames_per_episode, len(frames)), replace=False).tolist())
-        views: dict[int, dict[str, np.ndarray]] = {t: {} for t in pick}
-        for cam in ds.cameras:
-            for t, frame in enumerate(ep.frames(cam)):
-                if t in pick:
-                    views[t][cam] = frame
-        samples += [(views[t], labels[t]) for t in sorted(pick)]
-    metrics = train(samples, _texts(), args.out, config)
+    episodes = [(d, e) for d in map(LeRobotDataset, args.data) for e in d]
+    images, labels, groups = [], [], []
+    for k, (ds, ep) in enumerate(tqdm(episodes, desc="decoding episodes", unit="ep")):
+        truth = [_base(x) for x in ep.subtask()]
+        frames = [t for t, x in enumerate(truth) if x]
+        pick = sorted(rng.choice(frames, size=min(config.frames_per_episode, len(frames)), replace=False).tolist())
+        frames_at = video_sampler(ep, ds.cameras)
+        # tiled right away: the full-size frames of tens of thousands of samples would not fit in memory
+        images += [preprocess(v, config) for v in frames_at(pick)]
+        labels += [truth[t] for t in pick]
+        groups += [k] * len(pick)
+    metrics = train(torch.stack(images), labels, _texts(), args.out, config, groups=groups)
     print(json.dumps(metrics, indent=2))
     return 0
 

@@ -12,14 +12,15 @@ import hashlib
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from annotation.retrieval import CAMERAS, RetrievalBackend, tile_views
+from annotation.retrieval import RetrievalBackend
+from trisystem.views import CAMERAS, TABLE_CROPS, Box, check_box, tile_views
 
 CHECKPOINT = "dual_encoder.pt"
 CONFIG = "config.json"
@@ -29,7 +30,8 @@ CONFIG = "config.json"
 class DualEncoderConfig:
     """Model and training settings of the twin retrieval model."""
 
-    view_size: int = 96  # each camera is resized to view_size x view_size before tiling
+    view_size: int = 96  # each camera is cropped, then resized to view_size x view_size before tiling
+    crops: dict[str, Box] = field(default_factory=lambda: dict(TABLE_CROPS))
     channels: tuple[int, ...] = (16, 32, 64, 64)
     embed_dim: int = 64
     epochs: int = 8
@@ -37,6 +39,13 @@ class DualEncoderConfig:
     lr: float = 3e-3
     frames_per_episode: int = 240  # frames sampled per training episode
     seed: int = 0
+    shift: int = 4  # augmentation: random translation of the tiled image by up to this many pixels
+    brightness: float = 0.15  # augmentation: random gain in [1 - b, 1 + b]
+
+    @staticmethod
+    def from_json(raw: dict) -> DualEncoderConfig:
+        return DualEncoderConfig(**{**raw, "channels": tuple(raw["channels"]),
+                                    "crops": {c: check_box(b) for c, b in raw["crops"].items()}})
 
 
 def minilm_embeddings(texts: Sequence[str]) -> torch.Tensor:
@@ -55,14 +64,25 @@ def minilm_embeddings(texts: Sequence[str]) -> torch.Tensor:
     return nn.functional.normalize(pooled, dim=-1)
 
 
-def preprocess(views: dict[str, np.ndarray], view_size: int, cameras: Sequence[str] = CAMERAS) -> torch.Tensor:
-    """Resize each camera, tile them side by side and scale to [0, 1]: (3, S, S * n_cameras)."""
-    import cv2
+def preprocess(views: dict[str, np.ndarray], config: DualEncoderConfig) -> torch.Tensor:
+    """Crop and resize each camera and tile them side by side: uint8 (3, S, S * n_cameras), kept as bytes so that
+    a training set of tens of thousands of frames fits in memory."""
+    tiled = tile_views(views, CAMERAS, config.view_size, config.crops)
+    return torch.from_numpy(tiled).permute(2, 0, 1).contiguous()
 
-    small = {c: cv2.resize(views[c], (view_size, view_size), interpolation=cv2.INTER_AREA) for c in cameras
-             if c in views}
-    tiled = tile_views(small, cameras)
-    return torch.from_numpy(tiled).permute(2, 0, 1).float() / 255.0
+
+def augment(images: torch.Tensor, config: DualEncoderConfig, gen: torch.Generator) -> torch.Tensor:
+    """A random translation (edge-padded) and brightness gain per image of a float batch (B, 3, H, W)."""
+    if config.shift > 0:
+        s = config.shift
+        padded = nn.functional.pad(images, (s, s, s, s), mode="replicate")
+        h, w = images.shape[2:]
+        dy, dx = torch.randint(0, 2 * s + 1, (2, len(images)), generator=gen).tolist()
+        images = torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(dy, dx, strict=True))])
+    if config.brightness > 0:
+        gain = 1 + (torch.rand(len(images), 1, 1, 1, generator=gen) * 2 - 1) * config.brightness
+        images = (images * gain).clamp(0, 1)
+    return images
 
 
 class DualEncoder(nn.Module):
@@ -82,7 +102,7 @@ class DualEncoder(nn.Module):
         self.logit_scale = nn.Parameter(torch.tensor(np.log(10.0), dtype=torch.float32))
 
     def forward(self, images: torch.Tensor, text_embeddings: torch.Tensor) -> torch.Tensor:
-        """Logits (batch, n_texts): scaled cosine similarity."""
+        """Logits (batch, n_texts): scaled cosine similarity; ``images`` float in [0, 1] (B, 3, H, W)."""
         a = nn.functional.normalize(self.image(images), dim=-1)
         b = nn.functional.normalize(self.text(text_embeddings), dim=-1)
         return self.logit_scale.exp() * a @ b.T
@@ -96,8 +116,7 @@ class DualEncoderRetrieval(RetrievalBackend):
         if not (root / CHECKPOINT).exists():
             raise FileNotFoundError(f"no {CHECKPOINT} in {root}; train one with `trisystem annotate train`")
         meta = json.loads((root / CONFIG).read_text())
-        cfg = meta["config"]
-        self.config = DualEncoderConfig(**{**cfg, "channels": tuple(cfg["channels"])})
+        self.config = DualEncoderConfig.from_json(meta["config"])
         state = torch.load(root / CHECKPOINT, map_location="cpu", weights_only=True)
         self.model = DualEncoder(self.config)
         self.model.load_state_dict(state["model"])
@@ -114,27 +133,35 @@ class DualEncoderRetrieval(RetrievalBackend):
     def score(self, views: Sequence[dict[str, np.ndarray]], texts: Sequence[str]) -> np.ndarray:
         if not views:
             return np.zeros((0, len(texts)))
-        images = torch.stack([preprocess(v, self.config.view_size) for v in views])
+        images = torch.stack([preprocess(v, self.config) for v in views]).float() / 255.0
         return self.model(images, self._texts(texts)).numpy()
 
 
-def train(samples: Sequence[tuple[dict[str, np.ndarray], str]], texts: Sequence[str], out_dir: str | Path,
-          config: DualEncoderConfig = DualEncoderConfig(), val_fraction: float = 0.15) -> dict[str, float]:
-    """Train on (views, subtask) samples over the vocabulary ``texts``; writes the checkpoint and returns metrics."""
+def train(images: torch.Tensor, labels: Sequence[str], texts: Sequence[str], out_dir: str | Path,
+          config: DualEncoderConfig = DualEncoderConfig(), val_fraction: float = 0.15,
+          groups: Sequence[int] | None = None) -> dict[str, float]:
+    """Train on ``images`` (N, 3, H, W uint8, as ``preprocess`` makes them) labelled with ``labels`` from the
+    vocabulary ``texts``; writes the checkpoint and returns metrics.
+
+    ``groups``: the episode of each sample; validation then holds out whole episodes (frames of one episode are near
+    duplicates, so a frame-level split measures memory, not generalization)."""
     from tqdm import tqdm
 
-    if not samples:
+    if not len(labels):
         raise ValueError("no training samples")
-    unknown = sorted({s for _, s in samples} - set(texts))
+    if len(images) != len(labels):
+        raise ValueError(f"{len(images)} images but {len(labels)} labels")
+    unknown = sorted(set(labels) - set(texts))
     if unknown:
         raise ValueError(f"sample labels not in the vocabulary: {unknown}")
+    if groups is not None and len(groups) != len(labels):
+        raise ValueError(f"{len(labels)} samples but {len(groups)} group ids")
     torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    x = torch.stack([preprocess(v, config.view_size) for v, _ in samples])
-    y = torch.tensor([list(texts).index(s) for _, s in samples])
-    order = rng.permutation(len(samples))
-    n_val = max(1, int(len(samples) * val_fraction))
-    val, tr = order[:n_val], order[n_val:]
+    x = images
+    y = torch.tensor([list(texts).index(s) for s in labels])
+    val, tr = _split(len(labels), groups, val_fraction, rng)
     text_emb = minilm_embeddings(texts)
     model = DualEncoder(config)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr)
@@ -148,22 +175,45 @@ def train(samples: Sequence[tuple[dict[str, np.ndarray], str]], texts: Sequence[
         for i in tqdm(range(0, len(perm), config.batch_size), desc=f"epoch {epoch + 1}/{config.epochs}",
                       leave=False):
             idx = perm[i:i + config.batch_size]
-            loss = nn.functional.cross_entropy(model(x[idx], text_emb), y[idx])
+            images = augment(x[idx].float() / 255.0, config, gen)
+            loss = nn.functional.cross_entropy(model(images, text_emb), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
-        model.eval()
-        with torch.inference_mode():
-            acc = float((model(x[val], text_emb).argmax(1) == y[val]).float().mean())
+        acc = _accuracy(model, x[val], y[val], text_emb)
         history.append({"epoch": epoch + 1, "val_accuracy": acc, "train_loss": loss.item()})
         print(f"epoch {epoch + 1}: train loss {loss.item():.3f}, val accuracy {acc:.3f}", flush=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.save({"model": model.state_dict(), "text_embeddings": text_emb}, out / CHECKPOINT)
-    metrics = {"val_accuracy": history[-1]["val_accuracy"], "samples": len(samples),
-               "train_seconds": time.monotonic() - t0}
+    metrics = {"val_accuracy": history[-1]["val_accuracy"], "val_split": "episodes" if groups is not None
+               else "frames", "samples": len(labels), "train_seconds": time.monotonic() - t0}
     sha = hashlib.sha256((out / CHECKPOINT).read_bytes()).hexdigest()
     (out / CONFIG).write_text(json.dumps({"config": asdict(config), "texts": list(texts), "history": history,
                                           "metrics": metrics, "sha256": sha}, indent=2) + "\n")
     return metrics
+
+
+def _split(n: int, groups: Sequence[int] | None, val_fraction: float,
+           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(validation, training) sample indices: whole groups held out when given, else single samples."""
+    if groups is None:
+        order = rng.permutation(n)
+        n_val = max(1, int(n * val_fraction))
+        return order[:n_val], order[n_val:]
+    ids = np.asarray(groups)
+    uniq = rng.permutation(np.unique(ids))
+    if len(uniq) < 2:
+        raise ValueError("an episode-level validation split needs samples from at least two episodes")
+    held = uniq[:max(1, int(round(len(uniq) * val_fraction)))]
+    is_val = np.isin(ids, held)
+    return np.flatnonzero(is_val), np.flatnonzero(~is_val)
+
+
+@torch.inference_mode()
+def _accuracy(model: DualEncoder, x: torch.Tensor, y: torch.Tensor, text_emb: torch.Tensor) -> float:
+    model.eval()
+    hits = sum(int((model(x[i:i + 256].float() / 255.0, text_emb).argmax(1) == y[i:i + 256]).sum())
+               for i in range(0, len(x), 256))
+    return hits / max(1, len(x))

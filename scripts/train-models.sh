@@ -33,7 +33,7 @@ stage_collect() {
 
 stage_critic() {
   $T critic train --recipe tiny --data "$DATA/train_a" "$DATA/train_b" --out "$DATA/critic" --frame-stride 3 \
-    --epochs 12 --aci-oversample 4 --val-fraction 0.1 --seed 0
+    --epochs 12 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2
   $T critic calibrate --checkpoint "$DATA/critic" --data "$DATA/train_a" "$DATA/train_b"
   $T critic eval --checkpoint "$DATA/critic" --data "$DATA/eval" --json "$DATA/critic-eval.json"
   $T critic export --checkpoint "$DATA/critic" --out models/critic/tiny --dtype float16

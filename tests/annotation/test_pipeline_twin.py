@@ -1,4 +1,5 @@
-"""The full pipeline with the committed retrieval model on freshly recorded twin episodes (slow: it records them)."""
+"""The full pipeline with the committed retrieval model on freshly recorded twin episodes (slow: it records them),
+seeds the model never saw (training used 100-116 and 600-616)."""
 
 import numpy as np
 import pytest
@@ -14,18 +15,18 @@ from trisystem import vocabulary
 pytestmark = pytest.mark.slow
 
 
-def test_pipeline_beats_kinematics_alone_on_recorded_episodes(tmp_path):
+def test_pipeline_matches_truth_within_tolerance_on_recorded_episodes(tmp_path):
     v = vocabulary.load()
     texts = [s.text for s in v.subtasks]
-    collect(tmp_path / "ds", ("ordered", "scattered"), episodes=1, seed_start=900, progress=False)
+    collect(tmp_path / "ds", ("ordered", "scattered", "left_cup"), episodes=1, seed_start=900, progress=False)
     ds = LeRobotDataset(tmp_path / "ds")
     backend = DualEncoderRetrieval(DEFAULT_MODEL)
     for ep in ds:
         truth = [v.base_of(x).text if x and x != v.terminal else "" for x in ep.subtask()]
         ann = annotate_states(ep.state, video_sampler(ep, ds.cameras), backend, texts)
-        score = score_episode(ep.index, ann, truth, noisy=False)
-        # kinematics alone over-segments; retrieval merges most of its false positives away
-        assert score.pipeline_precision > score.kinematic_precision
-        assert len(ann.segments) < len(ann.starts)
-        assert score.frame_accuracy > 0.6, score
+        score = score_episode(ep.index, ann, truth, noisy=False, tolerance=15)
+        # the subtasks in the true order, every boundary within ±15 frames, and kinematics alone over-segments
+        assert score.edit == 1.0 and score.pipeline_f1 == 1.0, score
+        assert score.frame_accuracy >= 0.95, score
+        assert score.kinematic_precision < score.pipeline_precision
         assert set(np.unique(ann.frame_labels)) <= set(texts)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from annotation.dual_encoder import DualEncoderConfig, DualEncoderRetrieval, train
+from annotation.dual_encoder import DualEncoderConfig, DualEncoderRetrieval, preprocess, train
 from annotation.pipeline import PipelineConfig, annotate_states, sample_frames
-from annotation.retrieval import CAMERAS, tile_views
 from robot_agent.twin import scene
+from trisystem.views import CAMERAS
 
 TEXTS = ["pick and place the large bowl", "pick and place the small bowl"]
 COLORS = [(200, 40, 40), (40, 40, 200)]
@@ -19,13 +19,18 @@ def _views(k: int, rng) -> dict[str, np.ndarray]:
     return {c: img for c in CAMERAS}
 
 
+def _samples(n: int, rng) -> tuple[torch.Tensor, list[str]]:
+    images = torch.stack([preprocess(_views(i % 2, rng), DualEncoderConfig()) for i in range(n)])
+    return images, [TEXTS[i % 2] for i in range(n)]
+
+
 @pytest.fixture(scope="module")
 def retrieval(tmp_path_factory):
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    samples = [(_views(i % 2, rng), TEXTS[i % 2]) for i in range(96)]
+    images, labels = _samples(96, rng)
     out = tmp_path_factory.mktemp("retrieval")
-    metrics = train(samples, TEXTS, out, DualEncoderConfig(epochs=4))
+    metrics = train(images, labels, TEXTS, out, DualEncoderConfig(epochs=4))
     assert metrics["val_accuracy"] == 1.0
     return DualEncoderRetrieval(out)
 
@@ -41,9 +46,16 @@ def test_missing_checkpoint_is_named(tmp_path):
         DualEncoderRetrieval(tmp_path)
 
 
-def test_tile_views_names_missing_camera():
-    with pytest.raises(ValueError, match="cam_left_wrist"):
-        tile_views({"cam_high": np.zeros((4, 4, 3), np.uint8)})
+def test_validation_holds_out_whole_episodes(tmp_path):
+    rng = np.random.default_rng(2)
+    images, labels = _samples(40, rng)
+    groups = [i // 10 for i in range(40)]
+    metrics = train(images, labels, TEXTS, tmp_path, DualEncoderConfig(epochs=1), val_fraction=0.25, groups=groups)
+    assert metrics["val_split"] == "episodes"
+    with pytest.raises(ValueError, match="group ids"):
+        train(images, labels, TEXTS, tmp_path, DualEncoderConfig(epochs=1), groups=groups[:5])
+    with pytest.raises(ValueError, match="40 images but 39 labels"):
+        train(images, labels[:39], TEXTS, tmp_path, DualEncoderConfig(epochs=1))
 
 
 def test_sample_frames_stay_inside_intervals():

@@ -56,13 +56,13 @@ def test_segments_split_on_subtask_and_anomaly_flag():
 
 def test_aci_window_is_the_final_frames_or_starts_at_a_known_accident():
     seg = find_segments(["g"] * 30, [True] * 30)[0]
-    assert seg.onset == 10  # moment unknown: the final 20 frames
+    assert seg.onset == 10 and not seg.onset_recorded  # moment unknown: the final 20 frames
     assert list(aci_frames(seg, 30)) == list(range(10, 30))
     short = find_segments(["g"] * 8, [True] * 8, config=LabelConfig(aci_window=20))[0]
     assert short.onset == 0 and list(aci_frames(short, 8)) == list(range(8))
     assert find_segments(["g"] * 30, [True] * 30, config=LabelConfig(aci_window=5))[0].onset == 25
     pushed = find_segments(["g"] * 30 + ["h"] * 40, [True] * 30 + [False] * 40, accidents=[27, 50])[0]
-    assert pushed.onset == 27  # a recorded accident inside the attempt pins the onset
+    assert pushed.onset == 27 and pushed.onset_recorded  # a recorded accident inside the attempt pins the onset
     assert list(aci_frames(pushed, 70)) == list(range(27, 47))  # reaching past the segment's end
     assert list(aci_frames(pushed, 35)) == list(range(27, 35))
     assert find_segments(["g"] * 30, [True] * 30, accidents=[0])[0].onset == 10  # at the start: no moment

@@ -1,5 +1,7 @@
 """Evaluation figures and calibration rules on hand-made predictions (no model)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ from services.critic.learned.metrics import EpisodePredictions, aci_events, comp
 
 
 def _episode(n: int = 100) -> EpisodeLabels:
-    segs = (Segment(0, "a", 0, 40), Segment(0, "b", 40, 60, onset=45), Segment(0, "b", 60, 100))
+    segs = (Segment(0, "a", 0, 40), Segment(0, "b", 40, 60, onset=45, onset_recorded=True), Segment(0, "b", 60, 100))
     subtask = np.array(["a"] * 40 + ["b"] * 60, dtype=object)
     text = np.full(n, "", dtype=object)
     value = np.full(n, np.nan)
@@ -56,6 +58,17 @@ def test_late_detection_and_false_alarm_are_counted():
     assert fig["false_alarms"] == 1 and aci_events(kind) == [10, 57]
     caught = EpisodePredictions(el, kind, value, aci_hits={45: True})  # asked past the segment's end and caught
     assert compute([caught])["aci_recall"] == 1.0
+
+
+def test_an_accident_without_a_recorded_moment_makes_its_whole_attempt_its_zone():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    kind[41:43] = "anomaly"  # inside the failing attempt, before its labelled window (45..)
+    value = np.where(kind == "progress", el.value, -0.5)
+    assert compute([EpisodePredictions(el, kind, value)])["false_alarms"] == 1  # a pinned onset: too early
+    segs = (el.segments[0], Segment(0, "b", 40, 60, onset=45, onset_recorded=False), el.segments[2])
+    fig = compute([EpisodePredictions(dataclasses.replace(el, segments=segs), kind, value)])
+    assert fig["false_alarms"] == 0 and fig["aci_before_window"] == 1
 
 
 def test_rethreshold_and_aci_threshold_calibration():

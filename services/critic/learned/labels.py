@@ -60,13 +60,15 @@ DEFAULT_LABELS = LabelConfig()
 
 @dataclass(frozen=True)
 class Segment:
-    """Frames [start, end) of one episode spent on ``subtask``; ``onset``: the accident's first frame, if any."""
+    """Frames [start, end) of one episode spent on ``subtask``; ``onset``: the accident's first frame, if any;
+    ``onset_recorded``: whether the recording pins that frame (else it is the start of the final window)."""
 
     episode: int
     subtask: str
     start: int
     end: int
     onset: int | None = None
+    onset_recorded: bool = False
 
     @property
     def length(self) -> int:
@@ -97,10 +99,11 @@ def find_segments(subtasks: Sequence[str], anomaly: Sequence[bool] | None = None
         while j < len(subtasks) and subtasks[j] == subtasks[i] and flags[j] == flags[i] and j not in cuts:
             j += 1
         if subtasks[i]:
-            onset = None
+            onset, recorded = None, False
             if flags[i]:
-                onset = next((a for a in known if i < a < j), max(i, j - config.aci_window))
-            segments.append(Segment(episode, subtasks[i], i, j, onset))
+                hit = next((a for a in known if i < a < j), None)
+                onset, recorded = (hit, True) if hit is not None else (max(i, j - config.aci_window), False)
+            segments.append(Segment(episode, subtasks[i], i, j, onset, recorded))
         i = j
     return segments
 

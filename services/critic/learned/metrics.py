@@ -9,8 +9,11 @@
   segment's end are asked about the same subtask too, as the runtime keeps asking until the Critic fires
   (``EpisodePredictions.aci_hits``).
 - false alarms: an ``<aci>`` *event* is a run of consecutive ``<aci>`` verdicts (the runtime preempts on its first
-  frame); it is false when it starts outside every accident zone [onset, segment end + recall_window). Reported per
-  episode.
+  frame); it is false when it starts outside every accident zone. The zone of an accident whose moment the recording
+  pins (a drop, the push) is [onset, segment end + recall_window); an accident without a recorded moment (a missed
+  grasp: the attempt is aimed off from its start) makes the whole failing attempt its zone, [segment start, end +
+  recall_window). Reported per episode; ``aci_before_window`` counts the events inside such attempts but before
+  their labelled ``<aci>`` window (early calls the strict window would have counted false).
 - completion-trigger timing: for each completed segment (non-anomalous, and not the unfinished end of a failed
   episode), the first frame with V_pred > tau_succ(g) minus the segment's last frame; negative = early. Segments
   with no trigger are misses.
@@ -113,7 +116,7 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
     vocs: list[float] = []
     abs_err: list[float] = []
     onsets = caught = 0
-    false_alarms = 0
+    false_alarms = before_window = 0
     timing: list[int] = []
     misses = completed = 0
     n_eval = n_nv = 0
@@ -136,6 +139,7 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
                 vocs.append(r)
                 per_subtask.setdefault(seg.subtask, []).append(r)
         zone = np.zeros(el.length, dtype=bool)
+        early = np.zeros(el.length, dtype=bool)
         for seg in el.segments:
             if seg.onset is None:
                 continue
@@ -144,8 +148,11 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
                 caught += int(p.aci_hits[seg.onset])
             else:
                 caught += int((p.kind[seg.onset:min(seg.end, seg.onset + config.recall_window + 1)] == "anomaly").any())
-            zone[seg.onset:seg.end + config.recall_window] = True
-        false_alarms += sum(1 for f in aci_events(p.kind) if not zone[f])
+            zone[seg.onset if seg.onset_recorded else seg.start:seg.end + config.recall_window] = True
+            early[seg.start:seg.onset] |= not seg.onset_recorded
+        events = aci_events(p.kind)
+        false_alarms += sum(1 for f in events if not zone[f])
+        before_window += sum(1 for f in events if early[f])
         for seg in done:
             completed += 1
             t = tau.get(seg.subtask, TAU_SUCC)
@@ -170,6 +177,7 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
         "aci_recall": caught / onsets if onsets else float("nan"),
         "false_alarms": false_alarms,
         "false_alarms_per_episode": false_alarms / n_ep,
+        "aci_before_window": before_window,
         "completion": {
             "segments": completed,
             "triggered": len(timing),
