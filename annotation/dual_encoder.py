@@ -71,6 +71,11 @@ def preprocess(views: dict[str, np.ndarray], config: DualEncoderConfig) -> torch
     return torch.from_numpy(tiled).permute(2, 0, 1).contiguous()
 
 
+def to_unit(images: torch.Tensor) -> torch.Tensor:
+    """uint8 tiles (as ``preprocess`` makes them) as floats in [0, 1], the model's input."""
+    return images.float() / 255.0
+
+
 def augment(images: torch.Tensor, config: DualEncoderConfig, gen: torch.Generator) -> torch.Tensor:
     """A random translation (edge-padded) and brightness gain per image of a float batch (B, 3, H, W)."""
     if config.shift > 0:
@@ -133,7 +138,7 @@ class DualEncoderRetrieval(RetrievalBackend):
     def score(self, views: Sequence[dict[str, np.ndarray]], texts: Sequence[str]) -> np.ndarray:
         if not views:
             return np.zeros((0, len(texts)))
-        images = torch.stack([preprocess(v, self.config) for v in views]).float() / 255.0
+        images = to_unit(torch.stack([preprocess(v, self.config) for v in views]))
         return self.model(images, self._texts(texts)).numpy()
 
 
@@ -159,7 +164,6 @@ def train(images: torch.Tensor, labels: Sequence[str], texts: Sequence[str], out
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    x = images
     y = torch.tensor([list(texts).index(s) for s in labels])
     val, tr = _split(len(labels), groups, val_fraction, rng)
     text_emb = minilm_embeddings(texts)
@@ -175,13 +179,13 @@ def train(images: torch.Tensor, labels: Sequence[str], texts: Sequence[str], out
         for i in tqdm(range(0, len(perm), config.batch_size), desc=f"epoch {epoch + 1}/{config.epochs}",
                       leave=False):
             idx = perm[i:i + config.batch_size]
-            images = augment(x[idx].float() / 255.0, config, gen)
-            loss = nn.functional.cross_entropy(model(images, text_emb), y[idx])
+            batch = augment(to_unit(images[idx]), config, gen)
+            loss = nn.functional.cross_entropy(model(batch, text_emb), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
-        acc = _accuracy(model, x[val], y[val], text_emb)
+        acc = _accuracy(model, images[val], y[val], text_emb)
         history.append({"epoch": epoch + 1, "val_accuracy": acc, "train_loss": loss.item()})
         print(f"epoch {epoch + 1}: train loss {loss.item():.3f}, val accuracy {acc:.3f}", flush=True)
     out = Path(out_dir)
@@ -214,6 +218,6 @@ def _split(n: int, groups: Sequence[int] | None, val_fraction: float,
 @torch.inference_mode()
 def _accuracy(model: DualEncoder, x: torch.Tensor, y: torch.Tensor, text_emb: torch.Tensor) -> float:
     model.eval()
-    hits = sum(int((model(x[i:i + 256].float() / 255.0, text_emb).argmax(1) == y[i:i + 256]).sum())
+    hits = sum(int((model(to_unit(x[i:i + 256]), text_emb).argmax(1) == y[i:i + 256]).sum())
                for i in range(0, len(x), 256))
     return hits / max(1, len(x))

@@ -300,12 +300,7 @@ class Session:
             try:
                 timed = await self.clients.evaluate(obs, subtask, robot=self.robot)
             except ModelCallError as e:
-                self._rpc_error(e)
-                if not e.retryable:
-                    raise
-                self._hold("critic", str(e))
-                await asyncio.sleep(backoff)
-                backoff = min(2 * backoff, self.config.backoff_max_s)
+                backoff = await self._failed("critic", e, backoff)
                 continue
             backoff = self.config.backoff_initial_s
             self._recovered("critic")
@@ -373,12 +368,7 @@ class Session:
             try:
                 timed = await self.clients.plan(obs, self.scheduler.instruction, query.memory, robot=self.robot)
             except ModelCallError as e:
-                self._rpc_error(e)
-                if not e.retryable:
-                    raise
-                self._hold("brain", str(e))
-                await asyncio.sleep(backoff)
-                backoff = min(2 * backoff, self.config.backoff_max_s)
+                backoff = await self._failed("brain", e, backoff)
                 continue
             break
         self._recovered("brain")
@@ -425,13 +415,8 @@ class Session:
             try:
                 timed = await self.clients.act(obs, subtask, epoch, robot=self.robot, horizon=self.config.horizon)
             except ModelCallError as e:
-                self._rpc_error(e)
-                if not e.retryable:
-                    raise
-                self._hold("cerebellum", str(e))
                 plan = False
-                await asyncio.sleep(backoff)
-                backoff = min(2 * backoff, self.config.backoff_max_s)
+                backoff = await self._failed("cerebellum", e, backoff)
                 continue
             plan = True
             backoff = self.config.backoff_initial_s
@@ -479,6 +464,16 @@ class Session:
         self.link.send(agent_pb2.AgentDown(flush=agent_pb2.Flush(epoch=self.epoch)))
         self._flushed = True
         self._event("flush", epoch=self.epoch, why=why)
+
+    async def _failed(self, service: str, e: ModelCallError, backoff: float) -> float:
+        """A failed model call: record it; a permanent failure propagates, a retryable one holds the robot and
+        waits ``backoff`` seconds. Returns the next (doubled, capped) backoff."""
+        self._rpc_error(e)
+        if not e.retryable:
+            raise e
+        self._hold(service, str(e))
+        await asyncio.sleep(backoff)
+        return min(2 * backoff, self.config.backoff_max_s)
 
     def _hold(self, service: str, reason: str) -> None:
         """A model server failed: the robot holds until it answers again."""

@@ -10,8 +10,8 @@ import logging
 import os
 import sys
 
-from services.common.requests import ROBOT_CAMERAS
 from services.common.server import SERVICES, ServerConfig, run, service_definition
+from trisystem.views import CAMERAS
 
 
 def parse_options(items: list[str]) -> dict[str, str]:
@@ -40,7 +40,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
         p.add_argument("--metrics-port", type=int, default=None,
                        help="Prometheus /metrics port (default port + 1000; 0 picks a free one)")
         p.add_argument("--no-metrics", action="store_true", help="do not serve /metrics")
-        p.add_argument("--robot-cameras", default=",".join(ROBOT_CAMERAS),
+        p.add_argument("--robot-cameras", default=",".join(CAMERAS),
                        help="comma-separated cameras the robot may send (default %(default)s)")
         p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                        help="backend option, repeatable (e.g. arm_explicit=true, checkpoint=DIR)")

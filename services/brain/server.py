@@ -6,24 +6,18 @@ import grpc
 
 from services.brain.backend import BACKENDS, BrainBackend
 from services.common.requests import check_instruction, check_memory
-from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from services.common.server import ModelClock, ModelServicer, ServiceDefinition
 from trisystem import defaults
-from trisystem.v1 import brain_pb2, brain_pb2_grpc, common_pb2
+from trisystem.v1 import brain_pb2, brain_pb2_grpc
 
 
-class BrainServicer(brain_pb2_grpc.BrainServicer):
+class BrainServicer(ModelServicer, brain_pb2_grpc.BrainServicer):
     """Validates a ``PlanRequest`` and asks the backend for the next subtask."""
 
-    def __init__(self, server: ModelServer) -> None:
-        self._server = server
-        self._backend: BrainBackend = server.backend  # type: ignore[assignment]
+    _backend: BrainBackend
 
     async def Plan(self, request: brain_pb2.PlanRequest, context: grpc.aio.ServicerContext) -> brain_pb2.PlanResponse:
         return await self._server.unary(context, "Plan", lambda clock: self._plan(request, clock))
-
-    async def Describe(self, request: common_pb2.DescribeRequest,
-                       context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
-        return await self._server.describe(context)
 
     def _plan(self, request: brain_pb2.PlanRequest, clock: ModelClock) -> brain_pb2.PlanResponse:
         obs = self._server.decode_observation(request)

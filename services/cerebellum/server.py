@@ -7,26 +7,20 @@ import numpy as np
 
 from services.cerebellum.backend import BACKENDS, MAX_HORIZON, CerebellumBackend
 from services.common.requests import RequestError, check_subtask
-from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from services.common.server import ModelClock, ModelServicer, ServiceDefinition
 from trisystem import defaults
 from trisystem.codec import chunk_to_proto
 from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc, common_pb2
 
 
-class CerebellumServicer(cerebellum_pb2_grpc.CerebellumServicer):
+class CerebellumServicer(ModelServicer, cerebellum_pb2_grpc.CerebellumServicer):
     """Validates an ``ActRequest``, asks the backend for a chunk, checks and encodes it."""
 
-    def __init__(self, server: ModelServer) -> None:
-        self._server = server
-        self._backend: CerebellumBackend = server.backend  # type: ignore[assignment]
+    _backend: CerebellumBackend
 
     async def Act(self, request: cerebellum_pb2.ActRequest,
                   context: grpc.aio.ServicerContext) -> common_pb2.ActionChunk:
         return await self._server.unary(context, "Act", lambda clock: self._act(request, clock))
-
-    async def Describe(self, request: common_pb2.DescribeRequest,
-                       context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
-        return await self._server.describe(context)
 
     def _act(self, request: cerebellum_pb2.ActRequest, clock: ModelClock) -> common_pb2.ActionChunk:
         card = self._server.card

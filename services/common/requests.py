@@ -18,11 +18,7 @@ class RequestError(ValueError):
     """A malformed request; the text says what was wrong."""
 
 
-# The robot's cameras (robot_agent.robot.RobotSpec); a frame from any other camera is malformed.
-ROBOT_CAMERAS = CAMERAS
-
-
-def decode_observation(request: object, card: Card, robot_cameras: tuple[str, ...] = ROBOT_CAMERAS
+def decode_observation(request: object, card: Card, robot_cameras: tuple[str, ...] = CAMERAS
                        ) -> RobotObservation:
     """The request's ``observation`` field, decoded and checked: only the robot's cameras, every camera the
     backend reads (``card.cameras``) present, frames of ``card.image_size``, a finite state of ``card.state_dim``."""

@@ -32,9 +32,10 @@ from robot_agent.robot import RobotObservation
 from services.common.backend import Backend, Card, load_backend
 from services.common.executor import WorkerThread
 from services.common.metrics import ServerMetrics
-from services.common.requests import ROBOT_CAMERAS, decode_observation
+from services.common.requests import decode_observation
 from trisystem import defaults, vocabulary
 from trisystem.v1 import common_pb2
+from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
 
 log = logging.getLogger("trisystem.services")
@@ -62,7 +63,7 @@ class ServerConfig:
     metrics_port: int | None = None
     metrics: bool = True
     max_message_bytes: int = MAX_MESSAGE_BYTES
-    robot_cameras: tuple[str, ...] = ROBOT_CAMERAS  # frames from any other camera are malformed
+    robot_cameras: tuple[str, ...] = CAMERAS  # frames from any other camera are malformed
     grace_seconds: float = 0.25  # in-flight RPCs get this long on stop; keeps SIGTERM -> exit well under 1 s
 
 
@@ -357,3 +358,16 @@ def run(service_name: str, backend_name: str, options: dict[str, str] | None, co
     service = service_definition(service_name)
     backend = make_backend(service, backend_name, options)
     return asyncio.run(serve(service, backend, config))
+
+
+class ModelServicer:
+    """What the three servicers share: the ``ModelServer`` they answer for, its backend, and ``Describe``. Put it
+    before the generated servicer base so that its ``Describe`` wins."""
+
+    def __init__(self, server: ModelServer) -> None:
+        self._server = server
+        self._backend: Any = server.backend
+
+    async def Describe(self, request: common_pb2.DescribeRequest,
+                       context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
+        return await self._server.describe(context)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import grpc
 
 from services.common.requests import check_subtask
-from services.common.server import ModelClock, ModelServer, ServiceDefinition
+from services.common.server import ModelClock, ModelServicer, ServiceDefinition
 from services.critic.backend import BACKENDS, CriticBackend, Verdict
 from trisystem import defaults
-from trisystem.v1 import common_pb2, critic_pb2, critic_pb2_grpc
+from trisystem.v1 import critic_pb2, critic_pb2_grpc
 
 _KINDS = {
     "progress": critic_pb2.Verdict.PROGRESS,
@@ -17,20 +17,14 @@ _KINDS = {
 }
 
 
-class CriticServicer(critic_pb2_grpc.CriticServicer):
+class CriticServicer(ModelServicer, critic_pb2_grpc.CriticServicer):
     """Validates an ``EvaluateRequest`` and asks the backend for its verdict."""
 
-    def __init__(self, server: ModelServer) -> None:
-        self._server = server
-        self._backend: CriticBackend = server.backend  # type: ignore[assignment]
+    _backend: CriticBackend
 
     async def Evaluate(self, request: critic_pb2.EvaluateRequest,
                        context: grpc.aio.ServicerContext) -> critic_pb2.EvaluateResponse:
         return await self._server.unary(context, "Evaluate", lambda clock: self._evaluate(request, clock))
-
-    async def Describe(self, request: common_pb2.DescribeRequest,
-                       context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
-        return await self._server.describe(context)
 
     def _evaluate(self, request: critic_pb2.EvaluateRequest, clock: ModelClock) -> critic_pb2.EvaluateResponse:
         obs = self._server.decode_observation(request)

@@ -148,8 +148,11 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
                 caught += int(p.aci_hits[seg.onset])
             else:
                 caught += int((p.kind[seg.onset:min(seg.end, seg.onset + config.recall_window + 1)] == "anomaly").any())
-            zone[seg.onset if seg.onset_recorded else seg.start:seg.end + config.recall_window] = True
-            early[seg.start:seg.onset] |= not seg.onset_recorded
+            if seg.onset_recorded:
+                zone[seg.onset:seg.end + config.recall_window] = True
+            else:  # no recorded moment: the whole failing attempt
+                zone[seg.start:seg.end + config.recall_window] = True
+                early[seg.start:seg.onset] = True
         events = aci_events(p.kind)
         false_alarms += sum(1 for f in events if not zone[f])
         before_window += sum(1 for f in events if early[f])
