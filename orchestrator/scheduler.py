@@ -17,6 +17,16 @@ Read it beside the paper's Algorithm 1 (and §3.4, "Dynamic Preemption Logic"); 
 The scheduler decides; the caller (``orchestrator.session``) does what a ``Decision`` says: flush the buffer A (an epoch
 bump), reset the robot, query the Brain with m. One ``on_verdict`` call is one critic tick, so N_stag counts ticks.
 
+One extension, ``SchedulerConfig.rearm_ticks`` (20 by default; 0 is Algorithm 1 to the letter): once ``<aci>`` or
+"g completed" has fired, the same condition on the following ticks (the ``<aci>`` run goes on; V_t stays above
+tau_succ after the Brain answered g again, i.e. it disagrees) is held for up to ``rearm_ticks`` ticks instead of
+firing on every one; a tick on which the condition does not hold re-arms it, and so does a Brain answer naming a
+different subtask (a new question). Why: a learned Critic keeps a wrong verdict for a while, and the Brain, asked
+again, names the same subtask; to the letter, that is one preemption (a flush and a Brain call) per tick. Measured
+with the committed tiny Critic on 11 unseen twin episodes: 2 201 Brain calls (up to 787 in one episode) to the
+letter, 285 with ``rearm_ticks`` 20 (``services/critic/learned/README.md``). Held ``<aci>`` ticks count toward
+t_stag (no progress seen).
+
 Modes (the paper's Table 1 rows, one runtime):
 
 - ``tri``: the paper's system, as above.
@@ -58,6 +68,7 @@ class SchedulerConfig:
     n_stag: int = N_STAG
     tau_succ_by_subtask: Mapping[str, float] = field(default_factory=dict)
     n_stag_by_subtask: Mapping[str, int] = field(default_factory=dict)
+    rearm_ticks: int = 20  # a trigger that fired is held this many ticks while its condition persists (module doc)
 
     def __post_init__(self) -> None:
         for name, tau in {"default": self.tau_succ, **self.tau_succ_by_subtask}.items():
@@ -66,6 +77,8 @@ class SchedulerConfig:
         for name, n in {"default": self.n_stag, **self.n_stag_by_subtask}.items():
             if int(n) != n or n < 1:
                 raise ValueError(f"n_stag for {name}: {n} must be a whole number of critic ticks >= 1")
+        if int(self.rearm_ticks) != self.rearm_ticks or self.rearm_ticks < 0:
+            raise ValueError(f"rearm_ticks: {self.rearm_ticks} must be a whole number of critic ticks >= 0")
 
     def tau_for(self, subtask: str) -> float:
         """tau_succ of ``subtask``."""
@@ -121,6 +134,9 @@ class Scheduler:
         self.ticks = 0
         self.no_verdicts = 0  # "no_verdict" answers are counted, never acted on
         self.triggers: dict[str, int] = {}
+        self.held: Trigger | None = None  # the trigger that fired and whose condition has not cleared yet
+        self.held_ticks = 0  # ticks on which a held trigger did not fire again (all episode)
+        self._held_run = 0
         if self.mode is Mode.SINGLE:
             self.subtask = self.instruction  # single-system: l straight to the Cerebellum
 
@@ -157,6 +173,8 @@ class Scheduler:
             except KeyError as e:
                 raise ValueError(f"the Brain answered {subtask!r}, which is not in the {self.vocab.task} "
                                  "vocabulary") from e
+        if subtask != self.subtask:
+            self.held = None  # a new question: every trigger is armed
         self.subtask = subtask
 
     def on_verdict(self, verdict: Verdict) -> Decision:
@@ -171,14 +189,21 @@ class Scheduler:
         self.ticks += 1
         g = self.subtask
         if verdict.kind == "anomaly":  # y_t == <aci>: no V_t this tick, so l.5-l.6 do not apply
-            return self._preempt("anomaly", self.vocab.memory_accident)  # l.8-l.9
-        if verdict.kind != "progress" or verdict.value is None:
-            raise ValueError(f"verdict kind {verdict.kind!r} with value {verdict.value!r} is not a progress value")
-        v_t = float(verdict.value)
-        self.t_stag = 0 if v_t > self.v_max else self.t_stag + 1  # l.5
-        self.v_max = max(self.v_max, v_t)  # l.6
-        if v_t > self.config.tau_for(g):  # l.10
-            return self._preempt("completed", self.vocab.completed(g))  # l.11
+            if not self._holds("anomaly"):
+                return self._preempt("anomaly", self.vocab.memory_accident)  # l.8-l.9
+            self.t_stag += 1  # the same <aci> run: no progress seen
+        else:
+            if verdict.kind != "progress" or verdict.value is None:
+                raise ValueError(f"verdict kind {verdict.kind!r} with value {verdict.value!r} is not a progress "
+                                 "value")
+            v_t = float(verdict.value)
+            self.t_stag = 0 if v_t > self.v_max else self.t_stag + 1  # l.5
+            self.v_max = max(self.v_max, v_t)  # l.6
+            done = v_t > self.config.tau_for(g)
+            if self.held == "anomaly" or (self.held == "completed" and not done):
+                self.held = None  # the condition cleared: armed again
+            if done and not self._holds("completed"):  # l.10
+                return self._preempt("completed", self.vocab.completed(g))  # l.11
         if self.t_stag >= self.config.n_stag_for(g):  # l.12
             return self._preempt("stagnation", self.vocab.memory_stagnation, reset_robot=True)  # l.13
         return CONTINUE
@@ -187,7 +212,18 @@ class Scheduler:
         """l.16-l.17: a trigger fired: A <- {}, V_max <- -inf, t_stag <- 0; the caller queries the Brain (l.18)."""
         self._reset_tracking()
         self.triggers[trigger] = self.triggers.get(trigger, 0) + 1
+        self.held = trigger if self.config.rearm_ticks and trigger != "stagnation" else None
+        self._held_run = 0
         return Decision(trigger=trigger, memory=memory, reset_robot=reset_robot)
+
+    def _holds(self, trigger: Trigger) -> bool:
+        """Whether this tick's ``trigger`` is held: it fired, its condition has held on every tick since, and fewer
+        than ``rearm_ticks`` ticks have been held."""
+        if self.held != trigger or self._held_run >= self.config.rearm_ticks:
+            return False
+        self._held_run += 1
+        self.held_ticks += 1
+        return True
 
     def _reset_tracking(self) -> None:
         self.v_max = -math.inf

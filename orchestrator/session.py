@@ -146,7 +146,8 @@ class Session:
         self._set_state("running")
         self._event("episode_start", instruction=self.scheduler.instruction, mode=str(self.scheduler.mode),
                     scenario=self.status.scenario, seed=self.status.seed, wall=self.status.started_at,
-                    scheduler={"tau_succ": self.scheduler.config.tau_succ, "n_stag": self.scheduler.config.n_stag},
+                    scheduler={"tau_succ": self.scheduler.config.tau_succ, "n_stag": self.scheduler.config.n_stag,
+                               "rearm_ticks": self.scheduler.config.rearm_ticks},
                     session=asdict(self.config))
         if self._stop_reason is not None:  # stopped before it began
             await self._finish("stopped", self._stop_reason)
@@ -212,6 +213,7 @@ class Session:
             "brain_calls": dict(self.status.brain_calls), "preemptions": dict(self.status.preemptions),
             "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
             "no_verdicts": self.scheduler.no_verdicts,
+            "held_ticks": self.scheduler.held_ticks,
             "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
             "chunks_discarded": dict(self.chunks_discarded), "final_epoch": self.epoch,
             "degraded": list(self.degraded),

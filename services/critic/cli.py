@@ -21,7 +21,7 @@ def _train(args: argparse.Namespace) -> int:
     fields = {"weights_dir": args.weights_dir, "view_size": args.view_size}
     recipe = M.get_recipe(args.recipe, **{k: v for k, v in fields.items() if v})
     overrides = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
-                                   ("frame_stride", args.frame_stride),
+                                   ("frame_stride", args.frame_stride), ("other_stride", args.other_stride),
                                    ("bin_sigma", args.bin_sigma)) if v is not None}
     if overrides:
         recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, **overrides))
@@ -87,6 +87,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--frame-stride", type=int, help="train on every n-th frame")
+    t.add_argument("--other-stride", type=int, help="also ask every n-th labeled frame about a subtask that is not "
+                   "running there (default 0: off)")
     t.add_argument("--aci-window", type=int, default=20, help="final frames of an anomalous segment labeled <aci>")
     t.add_argument("--aci-oversample", type=int, default=4)
     t.add_argument("--bin-sigma", type=float, help="soft bin targets, in bins (0 = plain cross-entropy)")

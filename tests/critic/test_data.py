@@ -24,9 +24,22 @@ def test_labels_of_a_recorded_dataset(synthetic_dataset):
     assert el.extra == ()  # a retry of the same subtask follows: its frames are its own progress
     assert el.text[30 + ACCIDENT_END] != "<aci>"
     picks = D.select_frames(labels, stride=4)
-    assert all(t for _, _, _, t in picks)
-    assert sum(t == "<aci>" for _, _, _, t in picks) == ACCIDENT_END - ACCIDENT_AT  # all kept despite the stride
+    assert all(p.text for p in picks) and not any(p.other for p in picks)
+    assert sum(p.text == "<aci>" for p in picks) == ACCIDENT_END - ACCIDENT_AT  # all kept despite the stride
     assert np.isnan(el.value[:30]).sum() == 0
+    # asked about the large bowl on the small bowl's first frame (episode 0: large bowl 0-30, then small bowl):
+    # the large bowl is done and never tried again
+    first = labels[0]
+    assert first.subtask[30] != "pick and place the large bowl"
+    assert first.other["pick and place the large bowl"][30] == 0.0
+    assert np.isnan(first.other["pick and place the large bowl"][:30]).all()  # its own frames: not "other"
+    with_other = D.select_frames(labels, stride=4, other_stride=8)
+    others = [p for p in with_other if p.other]
+    assert others and len(with_other) == len(picks) + len(others)
+    for p in others:
+        el_p = labels[p.episode]
+        assert p.subtask != el_p.subtask[p.frame] and p.frame % 8 == 0
+        assert p.value == el_p.other[p.subtask][p.frame] and p.text == str(round((p.value + 1) * 100))
 
 
 def test_accident_frames_from_faults():

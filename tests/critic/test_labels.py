@@ -9,6 +9,7 @@ from services.critic.learned.labels import (
     aci_frames,
     find_segments,
     lmax_per_subtask,
+    other_subtask_values,
     segment_labels,
     segment_values,
     target_value,
@@ -106,3 +107,24 @@ def test_recorded_attempt_boundaries_split_two_accidents_in_a_row():
     assert len(find_segments(labels, flags)) == 2
     segs = find_segments(labels, flags, boundaries=[0, 30, 50])
     assert segs == [Segment(0, "g", 0, 30, onset=10), Segment(0, "g", 30, 50, onset=30), Segment(0, "g", 50, 60)]
+
+
+def test_other_subtask_values_count_to_the_next_completion():
+    # A runs 0-10, B 10-20 (accident), B again 20-30, C 30-40 times out (not completed)
+    a, b1, b2, c = (Segment(0, "A", 0, 10), Segment(0, "B", 10, 20, onset=15),
+                    Segment(0, "B", 20, 30), Segment(0, "C", 30, 40))
+    segs, done = [a, b1, b2, c], [a, b2]
+    vb = other_subtask_values(segs, done, "B", 45, lmax=20.0)
+    assert vb[0] == -1.0 and vb[9] == pytest.approx((9 - 29) / 20)  # B completes on frame 29: 20 frames to go
+    assert np.isnan(vb[10:30]).all()  # B's own frames are not "other"
+    assert (vb[30:40] == 0.0).all()  # done and never tried again
+    assert np.isnan(vb[40:]).all()  # no segment there
+    va = other_subtask_values(segs, done, "A", 45, lmax=20.0)
+    assert (va[10:40] == 0.0).all()
+    assert np.isnan(other_subtask_values(segs, done, "C", 45, lmax=20.0)).all()  # never completed: unknown
+    # completed once, then attempted again without completing: unknown after the new attempt began
+    retry = [Segment(0, "A", 0, 10), Segment(0, "B", 10, 20), Segment(0, "A", 20, 30)]
+    v = other_subtask_values(retry, retry[:2], "A", 30, lmax=20.0)
+    assert np.isnan(v[10:20]).all()
+    with pytest.raises(ValueError, match="L_max"):
+        other_subtask_values(segs, done, "B", 45, lmax=0.0)

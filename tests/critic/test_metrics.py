@@ -8,7 +8,7 @@ import pytest
 from services.critic.learned.calibrate import calibrate_aci_threshold, calibrate_subtask, longest_stall, trigger_error
 from services.critic.learned.data import EpisodeLabels
 from services.critic.learned.labels import Segment
-from services.critic.learned.metrics import EpisodePredictions, aci_events, compute, spearman
+from services.critic.learned.metrics import EpisodePredictions, OtherAnswers, aci_events, compute, spearman
 
 
 def _episode(n: int = 100) -> EpisodeLabels:
@@ -95,3 +95,22 @@ def test_tau_and_stall_calibration():
     # tau = -0.025 (bin >= 98): early by 1 and 9 frames, doubled: mean 10, beats never firing on the plateau (50)
     assert cal["tau_succ"] == pytest.approx(-0.025) and cal["missed"] == 0 and cal["segments"] == 2
     assert calibrate_subtask([np.full(20, -0.8)], lmax=20.0)["tau_succ"] == -0.041  # never fires: the default
+
+
+def test_questions_about_a_subtask_that_does_not_run():
+    el = _episode()
+    other_a = np.full(100, np.nan)
+    other_a[40:] = 0.0  # "a" is done from frame 40 on
+    other_b = np.full(100, np.nan)
+    other_b[:40] = -1.0  # "b" is far from done while "a" runs
+    el = dataclasses.replace(el, other={"a": other_a, "b": other_b})
+    kind = np.full(100, "progress", dtype=object)
+    value = np.where(np.isnan(el.value), -0.5, el.value)
+    answers = OtherAnswers(np.array([0, 10, 20, 50]), ("b", "b", "b", "a"),
+                           np.array(["progress", "progress", "anomaly", "progress"], dtype=object),
+                           np.array([-0.01, -0.9, np.nan, -0.02]))
+    fig = compute([EpisodePredictions(el, kind, value, other=answers)])["other_subtask"]
+    assert fig["questions"] == 4 and fig["aci_rate"] == 0.25
+    assert fig["false_completion_rate"] == 0.5  # "b" said done at frame 0 (truth -1); right at frame 10
+    assert fig["value_mae"] == pytest.approx((0.99 + 0.1 + 0.02) / 3)
+    assert compute([EpisodePredictions(el, kind, value)])["other_subtask"]["questions"] == 0

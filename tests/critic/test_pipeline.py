@@ -17,7 +17,7 @@ def checkpoint(synthetic_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("critic_ckpt") / "tiny"
     rc = cli.main(["critic", "train", "--recipe", "tiny", "--data", str(synthetic_dataset), "--out", str(out),
                    "--view-size", "32", "--epochs", "1", "--batch-size", "16", "--frame-stride", "3",
-                   "--val-fraction", "0.25", "--quiet"])
+                   "--other-stride", "6", "--val-fraction", "0.25", "--quiet"])
     assert rc == 0
     return out
 
@@ -29,6 +29,7 @@ def test_train_writes_checkpoint_and_metrics(checkpoint):
     metrics = json.loads((checkpoint / "metrics.json").read_text())
     assert [e["epoch"] for e in metrics["epochs"]] == [1]
     assert "val" in metrics["final"] and "voc" in metrics["final"]["val"]
+    assert "other_false_completion_rate" in metrics["final"]["val"]  # --other-stride: other subtasks asked too
     meta = json.loads((checkpoint / "critic.json").read_text())
     assert set(meta["lmax"]) == {s.text for s in vocabulary.load().subtasks[:3]}
 
@@ -36,7 +37,7 @@ def test_train_writes_checkpoint_and_metrics(checkpoint):
 def test_resume_continues_from_the_last_epoch(checkpoint, synthetic_dataset):
     rc = cli.main(["critic", "train", "--recipe", "tiny", "--data", str(synthetic_dataset), "--out",
                    str(checkpoint), "--view-size", "32", "--epochs", "2", "--batch-size", "16", "--frame-stride",
-                   "3", "--val-fraction", "0.25", "--resume", "--quiet"])
+                   "3", "--other-stride", "6", "--val-fraction", "0.25", "--resume", "--quiet"])
     assert rc == 0
     epochs = json.loads((checkpoint / "metrics.json").read_text())["epochs"]
     assert [e["epoch"] for e in epochs] == [1, 2]
@@ -49,6 +50,7 @@ def test_eval_and_calibrate(checkpoint, synthetic_dataset, tmp_path):
     res = json.loads(out.read_text())
     for key in ("voc", "value_mae", "aci_recall", "false_alarms_per_episode", "completion", "latency", "goals"):
         assert key in res
+    assert res["other_subtask"]["questions"] > 0  # asked about subtasks that are not running, too
     assert res["aci_onsets"] == 1 and res["episodes"] == 4
     assert res["latency"]["p50_ms"] > 0 and res["latency"]["threads"] == 1
     assert (tmp_path / "eval.png").stat().st_size > 1000

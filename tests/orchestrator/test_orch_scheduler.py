@@ -37,6 +37,55 @@ def test_defaults_are_the_papers() -> None:
     assert c.n_stag == N_STAG == 180
 
 
+LETTER = SchedulerConfig(rearm_ticks=0)  # Algorithm 1 to the letter: a trigger fires on every tick its condition holds
+
+
+def test_without_rearm_a_persisting_condition_fires_on_every_tick() -> None:
+    s = tri(LETTER)
+    for _ in range(5):
+        assert s.on_verdict(progress(-0.01)).trigger == "completed"
+        s.on_brain_answer(G0)  # the Brain disagrees: same subtask again
+    assert s.triggers == {"completed": 5} and s.held_ticks == 0
+
+
+def test_rearm_holds_a_rejected_completion_until_v_drops_or_rearm_ticks_pass() -> None:
+    s = tri(SchedulerConfig(rearm_ticks=3))
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"
+    s.on_brain_answer(G0)  # rejected: the Brain names the same subtask
+    assert [s.on_verdict(progress(-0.01)) for _ in range(3)] == [CONTINUE] * 3
+    assert s.held_ticks == 3
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"  # held long enough: fires again
+    s.on_brain_answer(G0)
+    assert s.on_verdict(progress(-0.3)) is CONTINUE  # the condition cleared: armed again
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"
+
+
+def test_rearm_a_new_subtask_is_a_new_question() -> None:
+    s = tri(SchedulerConfig(rearm_ticks=3))
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"
+    s.on_brain_answer(G1)
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"
+
+
+def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
+    s = tri(SchedulerConfig(rearm_ticks=20, n_stag=4))
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"
+    s.on_brain_answer(G0)
+    assert [s.on_verdict(ANOMALY) for _ in range(3)] == [CONTINUE] * 3
+    assert s.t_stag == 3
+    assert s.on_verdict(ANOMALY).trigger == "stagnation"  # no progress seen for N_stag ticks
+    s.on_brain_answer(G0)
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"  # stagnation is never held: the next <aci> fires
+    s.on_brain_answer(G0)
+    assert s.on_verdict(progress(-0.5)) is CONTINUE  # the run ended
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"
+
+
+def test_rearm_ticks_must_be_whole_and_not_negative() -> None:
+    with pytest.raises(ValueError, match="rearm_ticks"):
+        SchedulerConfig(rearm_ticks=-1)
+
+
 def test_line1_init() -> None:
     s = Scheduler(VOCAB)
     assert s.v_max == -math.inf and s.t_stag == 0 and s.subtask is None

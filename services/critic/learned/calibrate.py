@@ -132,7 +132,7 @@ def calibrate(checkpoint: Path, data: list[Path], episodes: list[int] | None = N
     label_cfg, lmax, source = checkpoint_labels(checkpoint)
     ds = D.open_dataset(data)
     labels = D.label_episodes(ds, D.episode_segments(ds, source, label_cfg, episodes), lmax, label_cfg)
-    preds = run_predictions(critic, ds, labels, progress)
+    preds = run_predictions(critic, ds, labels, progress, other_stride=0)  # only the running subtask's
     per: dict[str, list[np.ndarray]] = {}
     for p in preds:
         for seg in D.completed_segments(p.labels):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +25,11 @@ from services.critic.learned.labels import (
     Segment,
     find_segments,
     lmax_per_subtask,
+    other_subtask_values,
     segment_labels,
 )
 from trisystem import vocabulary
-from trisystem.progress import ANOMALY_TOKEN
+from trisystem.progress import ANOMALY_TOKEN, value_to_bin
 from trisystem.views import Box, tile_views
 
 
@@ -46,6 +47,7 @@ class EpisodeLabels:
     anomaly: np.ndarray  # (T,) bool: the recorded anomaly flag
     meta: dict
     extra: tuple[tuple[int, str], ...] = ()  # (frame, subtask): <aci> targets past an anomalous segment's end
+    other: Mapping[str, np.ndarray] = field(default_factory=dict)  # subtask -> (T,) V when asked on others' frames
 
 
 class DatasetUnion:
@@ -131,6 +133,7 @@ def label_episodes(ds: DatasetUnion, segments: dict[int, list[Segment]], lmax: d
         meta = {k: v for k, v in ep.meta.items() if isinstance(v, (str, int, float, bool))}
         meta["timeout_ends"] = _timeout_ends(ep.meta)
         unfinished = _unfinished(segs, meta)
+        completed = _completed(segs, meta)
         for seg in segs:
             subtask[seg.start:seg.end] = seg.subtask  # the question asked on these frames, target or not
         for seg in segs:
@@ -142,8 +145,16 @@ def label_episodes(ds: DatasetUnion, segments: dict[int, list[Segment]], lmax: d
                 elif subtask[fl.frame] != seg.subtask:
                     # past the end, unless a retry of the same subtask follows: its frames are its own progress
                     extra.append((fl.frame, fl.subtask))
+        past_end = set(extra)
+        other = {}
+        for g, lm in lmax.items():
+            v = other_subtask_values(segs, completed, g, n, lm)
+            for f in range(n):
+                if (f, g) in past_end:
+                    v[f] = np.nan  # that question's target is <aci>
+            other[g] = v
         out.append(EpisodeLabels(i, n, tuple(segs), subtask, text, value, aci, np.asarray(ep.anomaly, bool), meta,
-                                 tuple(extra)))
+                                 tuple(extra), other))
     return out
 
 
@@ -162,11 +173,15 @@ def _unfinished(segs: Sequence[Segment], meta: dict) -> Segment | None:
     return None
 
 
+def _completed(segs: Sequence[Segment], meta: dict) -> list[Segment]:
+    unfinished = _unfinished(segs, meta)
+    timeouts = set(meta.get("timeout_ends", []))
+    return [s for s in segs if not s.anomalous and s is not unfinished and s.end not in timeouts]
+
+
 def completed_segments(el: EpisodeLabels) -> list[Segment]:
     """The segments of an episode that ended in completion (not accidents, not timeouts, not the unfinished end)."""
-    unfinished = _unfinished(el.segments, el.meta)
-    timeouts = set(el.meta.get("timeout_ends", []))
-    return [s for s in el.segments if not s.anomalous and s is not unfinished and s.end not in timeouts]
+    return _completed(el.segments, el.meta)
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -202,12 +217,13 @@ class FrameSet:
     """Labeled frames ready for training: tiled images (memory-mapped) and their targets."""
 
     tiles: np.ndarray  # (M, H, W, 3) uint8, one per distinct frame
-    row: np.ndarray  # (N,) int: the tile of each sample (a frame may be asked about two subtasks)
+    row: np.ndarray  # (N,) int: the tile of each sample (a frame may be asked about several subtasks)
     episode: np.ndarray  # (N,) int
     frame: np.ndarray  # (N,) int
     subtask: list[str]
     text: list[str]
     value: np.ndarray  # (N,) float
+    other: np.ndarray  # (N,) bool: a bin target for a subtask that does not run on this frame
 
     def __len__(self) -> int:
         return len(self.text)
@@ -221,28 +237,52 @@ class FrameSet:
         return np.asarray(self.tiles[self.row[samples]])
 
 
-def select_frames(labels: Sequence[EpisodeLabels], stride: int) -> list[tuple[int, int, str, str]]:
-    """(episode, frame, subtask, target) to train on: every ``stride``-th frame with a bin target, and every
-    ``<aci>`` target (they are rare), including those past a segment's end."""
+@dataclass(frozen=True)
+class Pick:
+    """One training sample: frame ``frame`` of episode ``episode`` asked about ``subtask``, with its target;
+    ``other``: a bin target from ``EpisodeLabels.other`` (the failed subtask's ``<aci>`` past its end is not)."""
+
+    episode: int
+    frame: int
+    subtask: str
+    text: str
+    value: float
+    other: bool
+
+
+def select_frames(labels: Sequence[EpisodeLabels], stride: int, other_stride: int = 0) -> list[Pick]:
+    """The samples to train on: every ``stride``-th frame with a bin target, every ``<aci>`` target (they are rare,
+    including those past a segment's end), and with ``other_stride`` > 0, every ``other_stride``-th of the frames
+    with a bin target also asked about one other subtask that has a target there (drawn per episode, seeded)."""
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    if other_stride < 0:
+        raise ValueError(f"other_stride must be >= 0, got {other_stride}")
     out = []
     for el in labels:
+        rng = np.random.default_rng(el.index)
         for f in range(el.length):
             if el.text[f] and (f % stride == 0 or el.aci[f]):
-                out.append((el.index, f, str(el.subtask[f]), str(el.text[f])))
-        out.extend((el.index, f, g, ANOMALY_TOKEN) for f, g in el.extra)
+                out.append(Pick(el.index, f, str(el.subtask[f]), str(el.text[f]),
+                                float(el.value[f]) if not el.aci[f] else float("nan"), False))
+            if other_stride and f % other_stride == 0 and el.text[f] and not el.aci[f]:
+                asked = [g for g, v in el.other.items() if np.isfinite(v[f])]
+                if asked:
+                    g = asked[int(rng.integers(len(asked)))]
+                    v = float(el.other[g][f])
+                    out.append(Pick(el.index, f, g, str(value_to_bin(v)), v, True))
+        out.extend(Pick(el.index, f, g, ANOMALY_TOKEN, float("nan"), False) for f, g in el.extra)
     return out
 
 
 def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, cameras: Sequence[str],
                     view_size: int, cache_dir: Path, progress: bool = True,
-                    crops: Mapping[str, Box] | None = None) -> FrameSet:
+                    crops: Mapping[str, Box] | None = None, other_stride: int = 0) -> FrameSet:
     """Decode, tile and cache the selected frames (reusing a cache made from the same inputs)."""
-    picks = select_frames(labels, stride)
+    picks = select_frames(labels, stride, other_stride)
     if not picks:
         raise ValueError(f"no labeled frames in {ds.root} (no subtask segments?)")
-    frames = sorted({(e, f) for e, f, _, _ in picks})
+    frames = sorted({(p.episode, p.frame) for p in picks})
     row_of = {ef: r for r, ef in enumerate(frames)}
     inputs = [ds.key(), frames, list(cameras), view_size, sorted((crops or {}).items())]
     key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
@@ -267,13 +307,13 @@ def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: i
         arr.flush()
         del arr
         tmp.rename(path)
-    by_ep = {el.index: el for el in labels}
     return FrameSet(
         tiles=np.load(path, mmap_mode="r"),
-        row=np.array([row_of[(e, f)] for e, f, _, _ in picks]),
-        episode=np.array([e for e, _, _, _ in picks]),
-        frame=np.array([f for _, f, _, _ in picks]),
-        subtask=[g for _, _, g, _ in picks],
-        text=[t for _, _, _, t in picks],
-        value=np.array([by_ep[e].value[f] if t != ANOMALY_TOKEN else np.nan for e, f, _, t in picks]),
+        row=np.array([row_of[(p.episode, p.frame)] for p in picks]),
+        episode=np.array([p.episode for p in picks]),
+        frame=np.array([p.frame for p in picks]),
+        subtask=[p.subtask for p in picks],
+        text=[p.text for p in picks],
+        value=np.array([p.value for p in picks]),
+        other=np.array([p.other for p in picks], dtype=bool),
     )

@@ -21,7 +21,7 @@ from services.critic.learned import model as M
 from services.critic.learned.calibrate import load_calibration
 from services.critic.learned.decoding import DEFAULT_DECODE, DecodeConfig, predict
 from services.critic.learned.labels import LabelConfig
-from services.critic.learned.metrics import EpisodePredictions, MetricConfig, compute, json_safe
+from services.critic.learned.metrics import EpisodePredictions, MetricConfig, OtherAnswers, compute, json_safe
 
 GOALS = {"voc": 0.95, "aci_recall": 0.95, "false_alarms_per_episode": 0.1, "hz": 20.0}
 
@@ -35,9 +35,12 @@ def checkpoint_labels(path: Path) -> tuple[LabelConfig, dict[str, float], str]:
 
 
 def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: int = 32,
-                    decode: DecodeConfig = DEFAULT_DECODE, recall_window: int = 10) -> EpisodePredictions:
+                    decode: DecodeConfig = DEFAULT_DECODE, recall_window: int = 10,
+                    other_stride: int = 5) -> EpisodePredictions:
     """The Critic's verdict on every labeled frame of one episode, plus whether each accident was caught within
-    ``recall_window`` frames (asking the accident's subtask past its segment's end, as the runtime would)."""
+    ``recall_window`` frames (asking the accident's subtask past its segment's end, as the runtime would), plus,
+    on every ``other_stride``-th frame, the questions about each subtask that does not run there but has a target
+    (0 = none)."""
     kind = np.full(el.length, "", dtype=object)
     value = np.full(el.length, np.nan)
     p_aci = np.zeros(el.length)
@@ -52,29 +55,33 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
             for f in range(seg.onset, min(el.length, seg.onset + recall_window + 1)):
                 if f >= seg.end and el.subtask[f] != seg.subtask:
                     extra.setdefault(f, []).append(seg.onset)
-    # queue entries: (frame, onset or -1 for the frame's own segment, tile)
-    buf: list[tuple[int, int, np.ndarray]] = []
+    other: list[tuple[int, str, str, float]] = []  # (frame, subtask, kind, value)
+    # queue entries: (frame, subtask asked, onset or -1 for the frame's own segment or "other", tile)
+    buf: list[tuple[int, str, int | str, np.ndarray]] = []
 
     def flush() -> None:
-        subtasks = [el.subtask[f] if o < 0 else onset_subtask[o] for f, o, _ in buf]
-        res = predict(critic, np.stack([t for _, _, t in buf]), subtasks, decode)
-        for (f, o, _), r in zip(buf, res, strict=True):
+        res = predict(critic, np.stack([t for *_, t in buf]), [g for _, g, _, _ in buf], decode)
+        for (f, g, o, _), r in zip(buf, res, strict=True):
             p = r.p_aci if r.verdict.kind != "no_verdict" else 0.0
-            if o >= 0:
+            if o == "other":
+                other.append((f, g, r.verdict.kind, np.nan if r.verdict.value is None else r.verdict.value))
+            elif isinstance(o, int) and o >= 0:
                 aci_max[o] = max(aci_max[o], p)
-                continue
-            kind[f] = r.verdict.kind
-            p_aci[f] = p
-            bin_value[f] = r.bin_value
-            if r.verdict.value is not None:
-                value[f] = r.verdict.value
+            else:
+                kind[f] = r.verdict.kind
+                p_aci[f] = p
+                bin_value[f] = r.bin_value
+                if r.verdict.value is not None:
+                    value[f] = r.verdict.value
         buf.clear()
 
     for f, tile in enumerate(D.episode_tiles(ds, el.index, critic.recipe.cameras, critic.recipe.view_size,
                                              critic.recipe.crops)):
         if el.subtask[f]:
-            buf.append((f, -1, tile))
-        buf.extend((f, o, tile) for o in extra.get(f, []))
+            buf.append((f, str(el.subtask[f]), -1, tile))
+            if other_stride and f % other_stride == 0:
+                buf.extend((f, g, "other", tile) for g, v in el.other.items() if np.isfinite(v[f]))
+        buf.extend((f, onset_subtask[o], o, tile) for o in extra.get(f, []))
         if len(buf) >= batch:
             flush()
     if buf:
@@ -84,7 +91,10 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
             stop = min(seg.end, seg.onset + recall_window + 1)
             aci_max[seg.onset] = max(aci_max[seg.onset], float(p_aci[seg.onset:stop].max(initial=0.0)))
     hits = {o: m >= decode.aci_threshold for o, m in aci_max.items()}
-    return EpisodePredictions(el, kind, value, hits, p_aci, bin_value, aci_max)
+    answers = OtherAnswers(np.array([f for f, *_ in other], dtype=int), tuple(g for _, g, _, _ in other),
+                           np.array([k for _, _, k, _ in other], dtype=object),
+                           np.array([v for *_, v in other], dtype=float))
+    return EpisodePredictions(el, kind, value, hits, p_aci, bin_value, aci_max, answers)
 
 
 def measure_latency(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, n: int = 200) -> dict[str, float]:
@@ -158,11 +168,11 @@ class EvalArgs:
 
 
 def run_predictions(critic: M.CriticModel, ds: Any, labels: list[D.EpisodeLabels], progress: bool = True,
-                    decode: DecodeConfig = DEFAULT_DECODE) -> list[EpisodePredictions]:
-    """Predictions for every episode in ``labels``, with a progress bar."""
+                    decode: DecodeConfig = DEFAULT_DECODE, other_stride: int = 5) -> list[EpisodePredictions]:
+    """Predictions for every episode in ``labels``, with a progress bar (``predict_episode``)."""
     from tqdm import tqdm
 
-    return [predict_episode(critic, ds, el, decode=decode)
+    return [predict_episode(critic, ds, el, decode=decode, other_stride=other_stride)
             for el in tqdm(labels, desc="evaluating", unit="ep", disable=not progress)]
 
 

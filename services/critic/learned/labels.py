@@ -28,6 +28,12 @@ end (``data.label_episodes`` keeps them unless a retry of the same subtask follo
 next subtask a few frames after an accident while in the runtime the Critic is still being asked about the failed
 one. Frames before the onset get no target: the paper defines values only for
 valid executions, and those frames look like the valid executions the Critic learns them from.
+
+The runtime also asks about subtasks that are *not* running: right after the Brain names the next subtask the scene
+still shows the previous one just finished, and after an early completion the Brain repeats a subtask. A Critic
+trained only on the running subtask learns to read progress from the image and ignore the prompt (measured on
+held-out frames: nearly the same value for every prompt). ``other_subtask_values`` gives those questions the same
+Monte-Carlo return, counted to the asked subtask's next completion (so mostly V = -1, and 0 for a finished one).
 """
 
 from __future__ import annotations
@@ -127,6 +133,32 @@ def segment_values(length: int, lmax: float) -> np.ndarray:
         raise ValueError(f"L_max must be > 0, got {lmax}")
     t = np.arange(1, length + 1, dtype=np.float64)
     return np.maximum(-1.0, (t - length) / lmax)
+
+
+def other_subtask_values(segments: Sequence[Segment], completed: Sequence[Segment], subtask: str, length: int,
+                         lmax: float) -> np.ndarray:
+    """V of ``subtask`` on the frames where *another* subtask runs: the Critic asked about a subtask that is not
+    the one being executed (the Brain just moved on, or repeats a finished one). The same Monte-Carlo return,
+    counted to that subtask's next completion ``c`` in this episode (its last frame c - 1):
+    V = max(-1, (f - (c - 1)) / L_max); 0 once it is completed and never attempted again; NaN (no target) where the
+    episode does not say (it is never completed after f, or a later attempt never completes), on frames that run
+    ``subtask`` itself and on frames of no segment. ``completed``: the segments that ended in completion."""
+    if not lmax > 0:
+        raise ValueError(f"L_max must be > 0, got {lmax}")
+    out = np.full(length, np.nan)
+    last_frames = np.array(sorted(s.end - 1 for s in completed if s.subtask == subtask), dtype=np.int64)
+    last_attempt = max((s.start for s in segments if s.subtask == subtask), default=-1)
+    for seg in segments:
+        if seg.subtask == subtask:
+            continue
+        f = np.arange(seg.start, min(seg.end, length))
+        k = np.searchsorted(last_frames, f, side="right")  # first completion whose last frame is after f
+        ahead = k < len(last_frames)
+        c = last_frames[np.minimum(k, len(last_frames) - 1)] if len(last_frames) else np.zeros_like(f)
+        out[f[ahead]] = np.maximum(-1.0, (f[ahead] - c[ahead]) / lmax)
+        done = ~ahead & (k > 0) & (last_frames[k - 1] >= last_attempt if len(last_frames) else False)
+        out[f[done]] = 0.0
+    return out
 
 
 def aci_frames(segment: Segment, episode_length: int, config: LabelConfig = LabelConfig()) -> range:

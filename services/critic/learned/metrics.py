@@ -17,6 +17,9 @@
 - completion-trigger timing: for each completed segment (non-anomalous, and not the unfinished end of a failed
   episode), the first frame with V_pred > tau_succ(g) minus the segment's last frame; negative = early. Segments
   with no trigger are misses.
+- questions about a subtask that does not run on the frame (the runtime asks them right after the Brain moves on,
+  and when it repeats a subtask after an early completion; targets from ``labels.other_subtask_values``): value
+  MAE, the rate of false completions (V_pred > tau_succ(g) where the true V is not) and the rate of ``<aci>``.
 """
 
 from __future__ import annotations
@@ -67,6 +70,16 @@ def _rank(a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class OtherAnswers:
+    """The Critic's verdicts when asked about subtasks that do not run on the frame (``EpisodeLabels.other``)."""
+
+    frame: np.ndarray  # (K,) int
+    subtask: tuple[str, ...]
+    kind: np.ndarray  # (K,) object: "progress" | "anomaly" | "no_verdict"
+    value: np.ndarray  # (K,) float: the predicted V where kind == "progress", else NaN
+
+
+@dataclass(frozen=True)
 class EpisodePredictions:
     """The Critic's verdict on every frame of one episode (asked about the true subtask of that frame)."""
 
@@ -77,6 +90,7 @@ class EpisodePredictions:
     p_aci: np.ndarray | None = None  # (T,) share of <aci> among the verdict tokens (for re-thresholding)
     bin_value: np.ndarray | None = None  # (T,) V of the most likely bin, whatever the kind
     aci_max: dict[int, float] | None = None  # onset -> max p_aci over its recall window
+    other: OtherAnswers | None = None  # questions about subtasks that do not run on the frame
 
     def rethreshold(self, threshold: float) -> EpisodePredictions:
         """The verdicts this episode would get with ``aci_threshold = threshold`` (needs the diagnostics)."""
@@ -89,7 +103,8 @@ class EpisodePredictions:
         kind[aci] = "anomaly"
         value = np.where(decided & ~aci, self.bin_value, np.nan)
         hits = {o: m >= threshold for o, m in self.aci_max.items()}
-        return EpisodePredictions(self.labels, kind, value, hits, self.p_aci, self.bin_value, self.aci_max)
+        return EpisodePredictions(self.labels, kind, value, hits, self.p_aci, self.bin_value, self.aci_max,
+                                  self.other)
 
     def __post_init__(self) -> None:
         n = self.labels.length
@@ -121,8 +136,20 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
     misses = completed = 0
     n_eval = n_nv = 0
     per_subtask: dict[str, list[float]] = {}
+    other_err: list[float] = []
+    other_n = other_aci = other_below = other_false_done = 0
     for p in preds:
         el = p.labels
+        if p.other is not None:
+            for f, g, k, v in zip(p.other.frame, p.other.subtask, p.other.kind, p.other.value, strict=True):
+                true, t = float(el.other[g][f]), tau.get(g, TAU_SUCC)
+                other_n += 1
+                other_aci += int(k == "anomaly")
+                if k == "progress":
+                    other_err.append(abs(float(v) - true))
+                    if true <= t:
+                        other_below += 1
+                        other_false_done += int(v > t)
         evaluated = p.kind != ""
         n_eval += int(evaluated.sum())
         n_nv += int((p.kind == "no_verdict").sum())
@@ -188,5 +215,11 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
             "mean_abs_error_frames": float(np.abs(t_arr).mean()) if len(t_arr) else float("nan"),
             "median_error_frames": float(np.median(t_arr)) if len(t_arr) else float("nan"),
             "early_by_more_than_10": int((t_arr < -10).sum()),
+        },
+        "other_subtask": {
+            "questions": other_n,
+            "value_mae": float(np.mean(other_err)) if other_err else float("nan"),
+            "false_completion_rate": other_false_done / other_below if other_below else float("nan"),
+            "aci_rate": other_aci / other_n if other_n else float("nan"),
         },
     }

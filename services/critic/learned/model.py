@@ -61,6 +61,9 @@ class TrainConfig:
     frame_stride: int = 2  # train on every n-th frame of an episode (neighbouring frames are near duplicates)
     augment: bool = True
     bin_sigma: float = 0.0  # > 0: soft bin targets, a Gaussian over neighbouring bins; 0 = plain cross-entropy
+    # > 0: every n-th labeled frame is also asked about one subtask that is not running there (labels.py
+    # ``other_subtask_values``); 0 = the paper's labels only
+    other_stride: int = 0
 
 
 @dataclass(frozen=True)

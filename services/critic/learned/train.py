@@ -25,6 +25,7 @@ from services.critic.learned import model as M
 from services.critic.learned.decoding import DecodeConfig, predict
 from services.critic.learned.labels import LabelConfig
 from services.critic.learned.metrics import json_safe, spearman
+from trisystem.progress import TAU_SUCC
 
 STATE_FILE = "train_state.pt"
 METRICS_FILE = "metrics.json"
@@ -98,7 +99,9 @@ def loss_fn(critic: M.CriticModel, logits: torch.Tensor, targets: torch.Tensor, 
 
 def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int = 64) -> dict[str, float]:
     """Quick validation figures on ``rows`` of a frame set: verdict accuracy, value MAE, per-episode-segment
-    Spearman (VOC), <aci> recall and false-<aci> rate (frame level)."""
+    Spearman (VOC), <aci> recall and false-<aci> rate (frame level) on the running subtask's questions; on questions
+    about a subtask that is not running (``FrameSet.other``), value MAE and the rate of false completions (V above
+    the paper's tau_succ where the truth is below it)."""
     critic.model.eval()
     preds = []
     for s in range(0, len(rows), batch):
@@ -106,12 +109,15 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
         preds.extend(predict(critic, fs.images(r), [fs.subtask[i] for i in r], DecodeConfig()))
     texts = [fs.text[i] for i in rows]
     kinds = [p.verdict.kind for p in preds]
-    correct = np.mean([p.verdict.text == t for p, t in zip(preds, texts, strict=True)])
+    other = fs.other[rows]
+    own = ~other
+    correct = np.mean([p.verdict.text == t for p, t, o in zip(preds, texts, own, strict=True) if o])
     is_aci = np.array([t == "<aci>" for t in texts])
     said_aci = np.array([k == "anomaly" for k in kinds])
-    prog = np.array([k == "progress" for k in kinds]) & ~is_aci
+    decided = np.array([k == "progress" for k in kinds]) & ~is_aci
     pv = np.array([p.verdict.value if p.verdict.value is not None else np.nan for p in preds])
     tv = fs.value[rows]
+    prog = decided & own
     mae = float(np.nanmean(np.abs(pv[prog] - tv[prog]))) if prog.any() else float("nan")
     vocs = []
     keys = [(fs.episode[i], fs.subtask[i]) for i in rows]
@@ -119,14 +125,21 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
         m = np.array([k == key for k in keys]) & prog
         if m.sum() >= 5:
             vocs.append(spearman(fs.frame[rows][m], pv[m]))
-    return {
+    asked = decided & other
+    figures = {
         "accuracy": float(correct),
         "value_mae": mae,
         "voc": float(np.nanmean(vocs)) if vocs else float("nan"),
         "aci_recall_frames": float(said_aci[is_aci].mean()) if is_aci.any() else float("nan"),
-        "aci_false_rate_frames": float(said_aci[~is_aci].mean()) if (~is_aci).any() else float("nan"),
+        "aci_false_rate_frames": float(said_aci[own & ~is_aci].mean()) if (own & ~is_aci).any() else float("nan"),
         "no_verdict_rate": float(np.mean([k == "no_verdict" for k in kinds])),
     }
+    if other.any():
+        below = asked & (tv <= TAU_SUCC)
+        figures["other_value_mae"] = float(np.mean(np.abs(pv[asked] - tv[asked]))) if asked.any() else float("nan")
+        figures["other_false_completion_rate"] = float((pv[below] > TAU_SUCC).mean()) if below.any() else float("nan")
+        figures["other_aci_rate"] = float(said_aci[other].mean())
+    return figures
 
 
 def train(args: TrainArgs) -> dict[str, Any]:
@@ -149,9 +162,10 @@ def train(args: TrainArgs) -> dict[str, Any]:
     tr_labels = [el for el in labels if el.index in set(train_eps)]
     va_labels = [el for el in labels if el.index in set(val_eps)]
     train_fs = D.build_frame_set(ds, tr_labels, cfg.frame_stride, args.recipe.cameras, args.recipe.view_size,
-                                 cache, args.progress, args.recipe.crops)
+                                 cache, args.progress, args.recipe.crops, cfg.other_stride)
     val_fs = D.build_frame_set(ds, va_labels, max(1, cfg.frame_stride), args.recipe.cameras,
-                               args.recipe.view_size, cache, args.progress, args.recipe.crops) if va_labels else None
+                               args.recipe.view_size, cache, args.progress, args.recipe.crops,
+                               cfg.other_stride) if va_labels else None
 
     critic = M.load(out) if resuming else M.build(args.recipe, seed=args.seed)
     critic.model.train()
