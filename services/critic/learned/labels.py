@@ -32,8 +32,9 @@ valid executions, and those frames look like the valid executions the Critic lea
 The runtime also asks about subtasks that are *not* running: right after the Brain names the next subtask the scene
 still shows the previous one just finished, and after an early completion the Brain repeats a subtask. A Critic
 trained only on the running subtask learns to read progress from the image and ignore the prompt (measured on
-held-out frames: nearly the same value for every prompt). ``other_subtask_values`` gives those questions the same
-Monte-Carlo return, counted to the asked subtask's next completion (so mostly V = -1, and 0 for a finished one).
+held-out frames: mostly the same value for the three pick-and-place prompts). ``other_subtask_values`` gives
+those questions the same Monte-Carlo return, counted to the asked subtask's next completion (so mostly V = -1, and 0
+for a finished one).
 """
 
 from __future__ import annotations
