@@ -78,9 +78,9 @@ class Episode:
 
 
 @contextmanager
-def running_stack(home: Path, critic_backend: str | None) -> Iterator[Runtime]:
+def running_stack(home: Path, critic_backend: str | None, orchestrator_args: tuple[str, ...] = ()) -> Iterator[Runtime]:
     """The stack with ``critic_backend`` (None: the launcher's default, the learned Critic when committed) and an
-    in-process agent on the twin."""
+    in-process agent on the twin; ``orchestrator_args``: extra ``trisystem orchestrator`` options."""
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.cli import make_robot
     from robot_agent.link import LinkConfig
@@ -88,7 +88,7 @@ def running_stack(home: Path, critic_backend: str | None) -> Iterator[Runtime]:
     brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
     config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
                          critic_port=critic, critic_backend=critic_backend, robot_id=ROBOT_ID, with_agent=False,
-                         home=home, health_timeout_s=120)
+                         home=home, health_timeout_s=120, orchestrator_args=orchestrator_args)
     token = secrets.token_urlsafe(24)
     stack = Stack(config, token)
     stack.start()
