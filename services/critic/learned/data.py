@@ -145,14 +145,9 @@ def label_episodes(ds: DatasetUnion, segments: dict[int, list[Segment]], lmax: d
                 elif subtask[fl.frame] != seg.subtask:
                     # past the end, unless a retry of the same subtask follows: its frames are its own progress
                     extra.append((fl.frame, fl.subtask))
-        past_end = set(extra)
-        other = {}
-        for g, lm in lmax.items():
-            v = other_subtask_values(segs, completed, g, n, lm)
-            for f in range(n):
-                if (f, g) in past_end:
-                    v[f] = np.nan  # that question's target is <aci>
-            other[g] = v
+        other = {g: other_subtask_values(segs, completed, g, n, lm) for g, lm in lmax.items()}
+        for f, g in extra:
+            other[g][f] = np.nan  # that question's target is <aci>
         out.append(EpisodeLabels(i, n, tuple(segs), subtask, text, value, aci, np.asarray(ep.anomaly, bool), meta,
                                  tuple(extra), other))
     return out

@@ -56,17 +56,17 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
                 if f >= seg.end and el.subtask[f] != seg.subtask:
                     extra.setdefault(f, []).append(seg.onset)
     other: list[tuple[int, str, str, float]] = []  # (frame, subtask, kind, value)
-    # queue entries: (frame, subtask asked, onset or -1 for the frame's own segment or "other", tile)
-    buf: list[tuple[int, str, int | str, np.ndarray]] = []
+    # queue entries: (frame, subtask asked, why: "own" | "onset" | "other", the onset when "onset", tile)
+    buf: list[tuple[int, str, str, int, np.ndarray]] = []
 
     def flush() -> None:
-        res = predict(critic, np.stack([t for *_, t in buf]), [g for _, g, _, _ in buf], decode)
-        for (f, g, o, _), r in zip(buf, res, strict=True):
+        res = predict(critic, np.stack([e[-1] for e in buf]), [e[1] for e in buf], decode)
+        for (f, g, why, onset, _), r in zip(buf, res, strict=True):
             p = r.p_aci if r.verdict.kind != "no_verdict" else 0.0
-            if o == "other":
+            if why == "other":
                 other.append((f, g, r.verdict.kind, np.nan if r.verdict.value is None else r.verdict.value))
-            elif isinstance(o, int) and o >= 0:
-                aci_max[o] = max(aci_max[o], p)
+            elif why == "onset":
+                aci_max[onset] = max(aci_max[onset], p)
             else:
                 kind[f] = r.verdict.kind
                 p_aci[f] = p
@@ -78,10 +78,10 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
     for f, tile in enumerate(D.episode_tiles(ds, el.index, critic.recipe.cameras, critic.recipe.view_size,
                                              critic.recipe.crops)):
         if el.subtask[f]:
-            buf.append((f, str(el.subtask[f]), -1, tile))
+            buf.append((f, str(el.subtask[f]), "own", -1, tile))
             if other_stride and f % other_stride == 0:
-                buf.extend((f, g, "other", tile) for g, v in el.other.items() if np.isfinite(v[f]))
-        buf.extend((f, onset_subtask[o], o, tile) for o in extra.get(f, []))
+                buf.extend((f, g, "other", -1, tile) for g, v in el.other.items() if np.isfinite(v[f]))
+        buf.extend((f, onset_subtask[o], "onset", o, tile) for o in extra.get(f, []))
         if len(buf) >= batch:
             flush()
     if buf:
@@ -91,9 +91,9 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
             stop = min(seg.end, seg.onset + recall_window + 1)
             aci_max[seg.onset] = max(aci_max[seg.onset], float(p_aci[seg.onset:stop].max(initial=0.0)))
     hits = {o: m >= decode.aci_threshold for o, m in aci_max.items()}
-    answers = OtherAnswers(np.array([f for f, *_ in other], dtype=int), tuple(g for _, g, _, _ in other),
-                           np.array([k for _, _, k, _ in other], dtype=object),
-                           np.array([v for *_, v in other], dtype=float))
+    frames, subtasks, kinds, values = zip(*other, strict=True) if other else ((), (), (), ())
+    answers = OtherAnswers(np.array(frames, dtype=int), tuple(subtasks), np.array(kinds, dtype=object),
+                           np.array(values, dtype=float))
     return EpisodePredictions(el, kind, value, hits, p_aci, bin_value, aci_max, answers)
 
 

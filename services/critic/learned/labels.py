@@ -148,17 +148,19 @@ def other_subtask_values(segments: Sequence[Segment], completed: Sequence[Segmen
         raise ValueError(f"L_max must be > 0, got {lmax}")
     out = np.full(length, np.nan)
     last_frames = np.array(sorted(s.end - 1 for s in completed if s.subtask == subtask), dtype=np.int64)
-    last_attempt = max((s.start for s in segments if s.subtask == subtask), default=-1)
+    if not len(last_frames):
+        return out  # never completed here: no frame has a target
+    last_attempt = max(s.start for s in segments if s.subtask == subtask)
+    finished = last_frames[-1] >= last_attempt  # no attempt after its last completion: done for good
     for seg in segments:
         if seg.subtask == subtask:
             continue
         f = np.arange(seg.start, min(seg.end, length))
-        k = np.searchsorted(last_frames, f, side="right")  # first completion whose last frame is after f
+        k = np.searchsorted(last_frames, f, side="right")  # its next completion, if any
         ahead = k < len(last_frames)
-        c = last_frames[np.minimum(k, len(last_frames) - 1)] if len(last_frames) else np.zeros_like(f)
-        out[f[ahead]] = np.maximum(-1.0, (f[ahead] - c[ahead]) / lmax)
-        done = ~ahead & (k > 0) & (last_frames[k - 1] >= last_attempt if len(last_frames) else False)
-        out[f[done]] = 0.0
+        out[f[ahead]] = np.maximum(-1.0, (f[ahead] - last_frames[k[ahead]]) / lmax)
+        if finished:
+            out[f[~ahead]] = 0.0
     return out
 
 

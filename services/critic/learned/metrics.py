@@ -112,6 +112,20 @@ class EpisodePredictions:
             raise ValueError(f"episode {self.labels.index}: {len(self.kind)} verdicts for {n} frames")
 
 
+def other_subtask_figures(true: np.ndarray, kind: np.ndarray, value: np.ndarray, tau: np.ndarray) -> dict:
+    """The figures of questions about a subtask that does not run on the frame: ``true`` V, the verdict ``kind``,
+    the predicted ``value`` (NaN unless progress) and tau_succ of the asked subtask, one entry per question."""
+    kind = np.asarray(kind, dtype=object)
+    prog = kind == "progress"
+    below = prog & (true <= tau)
+    return {
+        "questions": len(kind),
+        "value_mae": float(np.abs(value[prog] - true[prog]).mean()) if prog.any() else float("nan"),
+        "false_completion_rate": float((value[below] > tau[below]).mean()) if below.any() else float("nan"),
+        "aci_rate": float((kind == "anomaly").mean()) if len(kind) else float("nan"),
+    }
+
+
 @dataclass(frozen=True)
 class MetricConfig:
     recall_window: int = 10
@@ -136,20 +150,17 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
     misses = completed = 0
     n_eval = n_nv = 0
     per_subtask: dict[str, list[float]] = {}
-    other_err: list[float] = []
-    other_n = other_aci = other_below = other_false_done = 0
+    other_true: list[float] = []
+    other_tau: list[float] = []
+    other_kind: list[str] = []
+    other_value: list[float] = []
     for p in preds:
         el = p.labels
         if p.other is not None:
-            for f, g, k, v in zip(p.other.frame, p.other.subtask, p.other.kind, p.other.value, strict=True):
-                true, t = float(el.other[g][f]), tau.get(g, TAU_SUCC)
-                other_n += 1
-                other_aci += int(k == "anomaly")
-                if k == "progress":
-                    other_err.append(abs(float(v) - true))
-                    if true <= t:
-                        other_below += 1
-                        other_false_done += int(v > t)
+            other_true.extend(float(el.other[g][f]) for f, g in zip(p.other.frame, p.other.subtask, strict=True))
+            other_tau.extend(tau.get(g, TAU_SUCC) for g in p.other.subtask)
+            other_kind.extend(p.other.kind)
+            other_value.extend(p.other.value)
         evaluated = p.kind != ""
         n_eval += int(evaluated.sum())
         n_nv += int((p.kind == "no_verdict").sum())
@@ -216,10 +227,6 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
             "median_error_frames": float(np.median(t_arr)) if len(t_arr) else float("nan"),
             "early_by_more_than_10": int((t_arr < -10).sum()),
         },
-        "other_subtask": {
-            "questions": other_n,
-            "value_mae": float(np.mean(other_err)) if other_err else float("nan"),
-            "false_completion_rate": other_false_done / other_below if other_below else float("nan"),
-            "aci_rate": other_aci / other_n if other_n else float("nan"),
-        },
+        "other_subtask": other_subtask_figures(np.array(other_true), np.array(other_kind, dtype=object),
+                                               np.array(other_value, dtype=float), np.array(other_tau)),
     }

@@ -24,7 +24,7 @@ from services.critic.learned import data as D
 from services.critic.learned import model as M
 from services.critic.learned.decoding import DecodeConfig, predict
 from services.critic.learned.labels import LabelConfig
-from services.critic.learned.metrics import json_safe, spearman
+from services.critic.learned.metrics import json_safe, other_subtask_figures, spearman
 from trisystem.progress import TAU_SUCC
 
 STATE_FILE = "train_state.pt"
@@ -100,8 +100,8 @@ def loss_fn(critic: M.CriticModel, logits: torch.Tensor, targets: torch.Tensor, 
 def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int = 64) -> dict[str, float]:
     """Quick validation figures on ``rows`` of a frame set: verdict accuracy, value MAE, per-episode-segment
     Spearman (VOC), <aci> recall and false-<aci> rate (frame level) on the running subtask's questions; on questions
-    about a subtask that is not running (``FrameSet.other``), value MAE and the rate of false completions (V above
-    the paper's tau_succ where the truth is below it)."""
+    about a subtask that is not running (``FrameSet.other``), ``metrics.other_subtask_figures`` with the paper's
+    tau_succ, as ``other_*``."""
     critic.model.eval()
     preds = []
     for s in range(0, len(rows), batch):
@@ -114,10 +114,9 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
     correct = np.mean([p.verdict.text == t for p, t, o in zip(preds, texts, own, strict=True) if o])
     is_aci = np.array([t == "<aci>" for t in texts])
     said_aci = np.array([k == "anomaly" for k in kinds])
-    decided = np.array([k == "progress" for k in kinds]) & ~is_aci
     pv = np.array([p.verdict.value if p.verdict.value is not None else np.nan for p in preds])
     tv = fs.value[rows]
-    prog = decided & own
+    prog = np.array([k == "progress" for k in kinds]) & ~is_aci & own
     mae = float(np.nanmean(np.abs(pv[prog] - tv[prog]))) if prog.any() else float("nan")
     vocs = []
     keys = [(fs.episode[i], fs.subtask[i]) for i in rows]
@@ -125,7 +124,6 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
         m = np.array([k == key for k in keys]) & prog
         if m.sum() >= 5:
             vocs.append(spearman(fs.frame[rows][m], pv[m]))
-    asked = decided & other
     figures = {
         "accuracy": float(correct),
         "value_mae": mae,
@@ -135,10 +133,9 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
         "no_verdict_rate": float(np.mean([k == "no_verdict" for k in kinds])),
     }
     if other.any():
-        below = asked & (tv <= TAU_SUCC)
-        figures["other_value_mae"] = float(np.mean(np.abs(pv[asked] - tv[asked]))) if asked.any() else float("nan")
-        figures["other_false_completion_rate"] = float((pv[below] > TAU_SUCC).mean()) if below.any() else float("nan")
-        figures["other_aci_rate"] = float(said_aci[other].mean())
+        asked = other_subtask_figures(tv[other], np.array(kinds, dtype=object)[other], pv[other],
+                                      np.full(int(other.sum()), TAU_SUCC))
+        figures.update({f"other_{k}": v for k, v in asked.items()})
     return figures
 
 
