@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable, Iterable
 from typing import Any
 
 Event = dict[str, Any]
@@ -39,11 +39,19 @@ class EventHub:
         for q in self._queues:
             q.put_nowait(None)  # the queue keeps one place free for this
 
-    async def subscribe(self, task_id: str | None = None) -> AsyncIterator[Event]:
-        """Events as they are published (of one task if ``task_id`` is given), until the hub closes."""
+    async def subscribe(self, task_id: str | None = None,
+                        backlog: Callable[[], Iterable[Event]] | None = None) -> AsyncIterator[Event]:
+        """Events as they are published (of one task if ``task_id`` is given), until the hub closes.
+
+        ``backlog`` gives events published before: they come first. It is read in the same step that registers the
+        subscription, so an event is either in the backlog or in the queue, never in both and never in neither.
+        """
         q: asyncio.Queue[Event | None] = asyncio.Queue(maxsize=self.queue_size + 1)
         self._queues[q] = task_id
+        earlier = list(backlog()) if backlog is not None else []
         try:
+            for kept in earlier:
+                yield kept
             while True:
                 event = await q.get()
                 if event is None:

@@ -177,9 +177,15 @@ class Orchestrator:
         self._jpeg_cache[robot] = (int(obs.seq), jpeg)
         return jpeg
 
-    def subscribe(self, task_id: str | None = None) -> AsyncIterator[dict[str, Any]]:
-        """Events of every task, or of ``task_id``, as they happen (see ``orchestrator.tasks``)."""
-        return self.hub.subscribe(task_id)
+    def subscribe(self, task_id: str | None = None, after: int | None = None) -> AsyncIterator[dict[str, Any]]:
+        """Events of every task, or of ``task_id``, as they happen (see ``orchestrator.tasks``). With ``after``, the
+        kept events of ``task_id`` numbered above it come first (``UnknownTask``)."""
+        if after is None:
+            return self.hub.subscribe(task_id)
+        if task_id is None:
+            raise ValueError("after needs a task_id: event numbers count within one task")
+        session = self._session(task_id)
+        return self.hub.subscribe(task_id, backlog=lambda: [e for e in session.status.events if e["seq"] > after])
 
     def health(self) -> dict[str, Any]:
         """For ``/api/health``."""

@@ -126,6 +126,7 @@ class Session:
         self._flushed = False  # a flush went down since the last chunk: the agent's buffer is empty, whatever it said
         self._report_waiters: dict[int, list[asyncio.Future[agent_pb2.AgentReport]]] = collections.defaultdict(list)
         self._events: collections.deque[dict[str, Any]] = collections.deque(maxlen=config.events_kept)
+        self._seq = 0  # number of the last event published: a panel resumes its stream after the events it has
         self._stop_reason: str | None = None
         self._body: asyncio.Task[None] | None = None
         self.subtasks: list[str] = []
@@ -544,8 +545,10 @@ class Session:
     def _event(self, event_type: str, /, **fields: Any) -> None:
         record = {"type": event_type, "t": round(self._t(), 4), **fields}
         self.recorder.record(record)
+        self._seq += 1
+        published = {**record, "seq": self._seq, "task": self.status.id, "robot": self.robot}
         if event_type in _STATUS_EVENTS:
-            self._events.append(record)
+            self._events.append(published)
             self.status.events = list(self._events)
         if self.hub is not None:
-            self.hub.publish({**record, "task": self.status.id, "robot": self.robot})
+            self.hub.publish(published)

@@ -11,8 +11,10 @@ The ``orchestrator.service.Orchestrator`` object (running in the asyncio loop of
 - ``orch.robots() -> list[RobotInfo]``: the connected agents.
 - ``orch.latest_frame(robot) -> bytes | None``: the latest head-camera (``cam_high``) frame as JPEG, None if the robot
   has sent none (``UnknownRobot`` if not connected).
-- ``orch.subscribe(task_id=None)``: an async iterator of event dicts (for server-sent events), every event of every
-  task or only of one: ``{"type": ..., "task": id, "robot": ..., "t": seconds since the task started, ...}``, the
+- ``orch.subscribe(task_id=None, after=None)``: an async iterator of event dicts (for server-sent events), every
+  event of every task or only of one: ``{"type": ..., "task": id, "robot": ..., "seq": n, "t": seconds since the task
+  started, ...}`` (``seq`` numbers a task's events from 1; with ``after``, the events ``TaskStatus.events`` still keeps
+  with ``seq > after`` come first, so a client that read a snapshot misses none of those), the
   same records as the run's ``trace.jsonl`` (``orchestrator.recorder`` lists their fields): ``task`` (state
   changes: ``state``, ``reason``), ``episode_start`` / ``episode_end`` (``outcome``, ``twin_success``), ``verdict``
   (``kind``, ``value``, ``epoch``, ``subtask``, ``latency``, ``dropped``), ``trigger`` (``trigger``, ``memory``,

@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, status
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, status
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -40,6 +40,8 @@ STATIC_FILES = {"app.js": "text/javascript", "chart.js": "text/javascript", "sty
 
 TaskId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_.:-]{1,128}$", description="task id")]
 RobotPath = Annotated[RobotId, PathParam(description="robot id")]
+ResumeAfter = Annotated[int | None, Query(ge=0, description="replay the kept events with a larger seq first")]
+LastEventId = Annotated[int | None, Header(ge=0, description="sent by a reconnecting EventSource; wins over after")]
 
 _UNAUTHORIZED: dict[int | str, dict[str, Any]] = {
     401: {"model": Problem, "description": "missing or invalid bearer token"}}
@@ -133,13 +135,21 @@ def router(orch: Orchestrator, token: str | None = None) -> APIRouter:
 
     @api.get("/api/tasks/{task_id}/events", tags=["tasks"], operation_id="task_events",
              response_class=EventSourceResponse, responses=_NOT_FOUND, dependencies=[Depends(known_task)])
-    async def task_events(task_id: TaskId) -> AsyncIterator[ServerSentEvent]:
-        """Server-sent events of one task (verdict, brain, trigger, chunk, rpc, task, ...) until it ends."""
+    async def task_events(task_id: TaskId, after: ResumeAfter = None,
+                          last_event_id: LastEventId = None) -> AsyncIterator[ServerSentEvent]:
+        """Server-sent events of one task (verdict, brain, trigger, chunk, rpc, task, ...) until it ends. Each has
+        its ``seq`` as SSE id; ``after`` (or a reconnecting browser's Last-Event-ID) first replays the kept events
+        numbered above it, so nothing between a status snapshot and the stream is lost."""
         if finished(task_id):
             return
-        async for event in orch.subscribe(task_id):
+        resume = last_event_id if last_event_id is not None else after
+        try:
+            events = orch.subscribe(task_id, after=resume)
+        except UnknownTask:  # forgotten since the dependency checked it: it is long over
+            return
+        async for event in events:
             # One SSE event type ("message"): the event dict carries its own "type", so new types need no page change.
-            yield ServerSentEvent(data=finite(event))
+            yield ServerSentEvent(data=finite(event), id=str(event["seq"]))
             # The last event of a task is the "task" event of its final state (it follows "episode_end").
             if event.get("type") == "task" and finished(task_id):
                 return

@@ -8,7 +8,9 @@ const STATUS_PERIOD_MS = 500;
 const LIST_PERIOD_MS = 2000;
 const LOG_LIMIT = 400;
 
-const panel = { options: null, chart: null, task: null, source: null, lastSubtask: null, statusTimer: null };
+const panel = {
+  options: null, chart: null, task: null, source: null, lastSubtask: null, lastSeq: 0, statusTimer: null,
+};
 
 const token = () => sessionStorage.getItem(TOKEN_KEY) || "";
 
@@ -67,6 +69,9 @@ function worthLogging(event) {
 }
 
 function onEvent(event) {
+  // The stream replays what the snapshot may have missed; a reconnect can repeat an event.
+  if (event.seq <= panel.lastSeq) return;
+  panel.lastSeq = event.seq;
   const chart = panel.chart;
   if (event.type === "verdict" && event.kind === "progress" && event.value !== null && event.value !== undefined) {
     chart.addValue(event.t, event.value);
@@ -117,12 +122,13 @@ function attach(task) {
   detach();
   panel.task = task.id;
   panel.lastSubtask = null;
+  panel.lastSeq = 0;
   panel.chart.clear();
   $("log").replaceChildren();
   task.events.forEach(onEvent);
   showStatus(task);
   if (task.done) return;
-  panel.source = new EventSource(`/api/tasks/${encodeURIComponent(task.id)}/events`);
+  panel.source = new EventSource(`/api/tasks/${encodeURIComponent(task.id)}/events?after=${panel.lastSeq}`);
   panel.source.onmessage = (message) => onEvent(JSON.parse(message.data));
   panel.statusTimer = setInterval(refreshStatus, STATUS_PERIOD_MS);
 }

@@ -76,16 +76,23 @@ def test_unknown_ids_get_404(client, panel):
     assert reply.status_code == 404 and "no-such-robot" in reply.json()["detail"]
 
 
-def read_events(client: httpx.Client, task_id: str, want: int, timeout: float = 20.0) -> list[dict]:
-    """The first ``want`` server-sent events of a task."""
+def read_events(client: httpx.Client, task_id: str, want: int, timeout: float = 20.0, **params) -> list[dict]:
+    """The first ``want`` server-sent events of a task; each SSE id is checked against the event's seq."""
     events: list[dict] = []
-    with client.stream("GET", f"/api/tasks/{task_id}/events", timeout=timeout) as reply:
+    fields: dict[str, str] = {}
+    with client.stream("GET", f"/api/tasks/{task_id}/events", params=params, timeout=timeout) as reply:
         assert reply.status_code == 200 and reply.headers["content-type"].startswith("text/event-stream")
         for line in reply.iter_lines():
-            if line.startswith("data:"):
-                events.append(json.loads(line[5:]))
+            if line:
+                name, _, value = line.partition(":")
+                fields[name] = value.strip()
+                continue
+            if "data" in fields:  # a blank line ends an event
+                events.append(json.loads(fields["data"]))
+                assert events[-1]["seq"] == int(fields["id"]), fields
                 if len(events) >= want:
                     break
+            fields = {}
     return events
 
 
@@ -107,6 +114,13 @@ def test_start_running_busy_stop(client, panel):
         events = read_events(client, task_id, want=5)
         assert {e["task"] for e in events} == {task_id}
         assert "verdict" in {e["type"] for e in events}
+        # Resuming from a snapshot: the kept events after it come first, in order, then the live ones.
+        kept = [e["seq"] for e in task["events"]]
+        assert kept == sorted(kept) and kept[0] == 1, kept
+        resumed = read_events(client, task_id, want=len(kept) + 3, after=kept[0])
+        seqs = [e["seq"] for e in resumed]
+        assert seqs[:len(kept) - 1] == kept[1:] and seqs == sorted(set(seqs)), seqs
+        assert client.get(f"/api/tasks/{task_id}/events", params={"after": -1}).status_code == 422
 
         frame = client.get(f"/api/robots/{panel.robot}/frame.jpg")
         assert frame.status_code == 200 and frame.headers["content-type"] == "image/jpeg"

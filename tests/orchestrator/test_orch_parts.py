@@ -48,6 +48,24 @@ def test_event_hub_filters_and_drops_oldest_for_slow_subscribers() -> None:
     asyncio.run(main())
 
 
+def test_event_hub_backlog_comes_first_and_nothing_falls_between() -> None:
+    async def main() -> None:
+        hub = EventHub()
+        kept = [{"task": "a", "seq": 1}, {"task": "a", "seq": 2}]
+
+        def backlog() -> list[dict[str, object]]:
+            hub.publish({"task": "a", "seq": 99})  # published before the snapshot is read: the queue has it
+            return list(kept)
+
+        it = hub.subscribe("a", backlog=backlog)
+        first = await anext(it)
+        hub.publish({"task": "a", "seq": 3})
+        hub.close()
+        got = [first] + [e async for e in it]
+        assert [e["seq"] for e in got] == [1, 2, 99, 3]
+    asyncio.run(main())
+
+
 def test_recorder_writes_json_lines_and_summary(tmp_path: Path) -> None:
     frames: list[float] = []
 
