@@ -40,6 +40,11 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--rearm-ticks", type=int, default=SchedulerConfig.rearm_ticks,
                         help="ticks a fired trigger is held while its condition persists (0: fire on every tick, "
                         "Algorithm 1 to the letter)")
+    parser.add_argument("--aci-confirm", type=int, default=SchedulerConfig.aci_confirm,
+                        help="<aci> ticks among the last --aci-window before the accident trigger fires (1: Algorithm "
+                        "1 to the letter)")
+    parser.add_argument("--aci-window", type=int, default=SchedulerConfig.aci_window,
+                        help="critic ticks over which --aci-confirm counts")
     parser.add_argument("--thresholds", type=Path, default=None,
                         help='JSON {"tau_succ": {subtask: value}, "n_stag": {subtask: ticks}} (e.g. a calibration)')
     parser.add_argument("--time-limit", type=float, default=SessionConfig.time_limit_s,
@@ -72,7 +77,8 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
         endpoints=Endpoints(brain=args.brain, cerebellum=args.cerebellum, critic=args.critic),
         deadlines=Deadlines(plan=args.plan_deadline, act=args.act_deadline, evaluate=args.evaluate_deadline),
         scheduler=SchedulerConfig(tau_succ=args.tau_succ, n_stag=args.n_stag, tau_succ_by_subtask=tau_by,
-                                  n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks),
+                                  n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks,
+                                  aci_confirm=args.aci_confirm, aci_window=args.aci_window),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon),
         reports=not args.no_report,

@@ -31,6 +31,9 @@ CRITIC_EVALUATIONS = Counter("trisystem_critic_evaluations", "Critic (System Thr
                              ["robot"], registry=REGISTRY)
 PREEMPTIONS = Counter("trisystem_preemptions", "Algorithm 1 triggers that preempted execution, by trigger",
                       ["robot", "reason"], registry=REGISTRY)
+TRIGGERS_WITHHELD = Counter("trisystem_triggers_withheld", "Critic ticks whose trigger condition held but did not "
+                            "preempt: held (rearm_ticks) or an <aci> not yet confirmed (aci_confirm)",
+                            ["robot", "reason"], registry=REGISTRY)
 CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped on arrival, by why",
                            ["robot", "reason"], registry=REGISTRY)
 CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",

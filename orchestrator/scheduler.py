@@ -27,6 +27,13 @@ with the committed tiny Critic on 11 unseen twin episodes: 2 201 Brain calls (up
 letter, 285 with ``rearm_ticks`` 20 (``services/critic/learned/README.md``). Held ``<aci>`` ticks count toward
 t_stag (no progress seen).
 
+A second, ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``: 2 of 5 by default;
+``aci_confirm`` 1 is the letter): l.8 fires on an ``<aci>`` once that many of the last ``aci_window`` critic ticks
+since the last trigger said ``<aci>``; an unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why:
+many of a learned Critic's false ``<aci>`` are single ticks, while a real accident keeps coming back. Measured
+offline on 16 held-out twin episodes with the committed Critic (``services/critic/learned/README.md``), its
+calibration redone for the gate: 20 false alarms to the letter, 11 with 2 of 5, the same 9 of 10 accidents caught.
+
 Modes (the paper's Table 1 rows, one runtime):
 
 - ``tri``: the paper's system, as above.
@@ -45,6 +52,7 @@ from enum import StrEnum
 from typing import Literal
 
 from services.critic.backend import Verdict
+from trisystem.aci_gate import ACI_CONFIRM, ACI_WINDOW, AciGate, GateConfig
 from trisystem.progress import N_STAG, TAU_SUCC
 from trisystem.vocabulary import Vocabulary
 
@@ -69,6 +77,8 @@ class SchedulerConfig:
     tau_succ_by_subtask: Mapping[str, float] = field(default_factory=dict)
     n_stag_by_subtask: Mapping[str, int] = field(default_factory=dict)
     rearm_ticks: int = 20  # a trigger that fired is held this many ticks while its condition persists (module doc)
+    aci_confirm: int = ACI_CONFIRM  # <aci> ticks among the last aci_window before l.8 fires (module doc)
+    aci_window: int = ACI_WINDOW
 
     def __post_init__(self) -> None:
         for name, tau in {"default": self.tau_succ, **self.tau_succ_by_subtask}.items():
@@ -79,6 +89,12 @@ class SchedulerConfig:
                 raise ValueError(f"n_stag for {name}: {n} must be a whole number of critic ticks >= 1")
         if int(self.rearm_ticks) != self.rearm_ticks or self.rearm_ticks < 0:
             raise ValueError(f"rearm_ticks: {self.rearm_ticks} must be a whole number of critic ticks >= 0")
+        GateConfig(self.aci_confirm, self.aci_window)  # raises for bad values
+
+    @property
+    def gate(self) -> GateConfig:
+        """The ``<aci>`` confirmation."""
+        return GateConfig(self.aci_confirm, self.aci_window)
 
     def tau_for(self, subtask: str) -> float:
         """tau_succ of ``subtask``."""
@@ -137,6 +153,8 @@ class Scheduler:
         self.held: Trigger | None = None  # the trigger that fired and whose condition has not cleared yet
         self.held_ticks = 0  # ticks on which a held trigger did not fire again (all episode)
         self._held_run = 0
+        self._gate = AciGate(self.config.gate)
+        self.unconfirmed_ticks = 0  # <aci> ticks that did not fire for want of confirmation (all episode)
         if self.mode is Mode.SINGLE:
             self.subtask = self.instruction  # single-system: l straight to the Cerebellum
 
@@ -189,10 +207,13 @@ class Scheduler:
         self.ticks += 1
         g = self.subtask
         if verdict.kind == "anomaly":  # y_t == <aci>: no V_t this tick, so l.5-l.6 do not apply
-            if not self._holds("anomaly"):
+            if not self._gate.tick(True):
+                self.unconfirmed_ticks += 1
+            elif not self._holds("anomaly"):
                 return self._preempt("anomaly", self.vocab.memory_accident)  # l.8-l.9
-            self.t_stag += 1  # the same <aci> run: no progress seen
+            self.t_stag += 1  # not confirmed yet, or the same <aci> run: no progress seen
         else:
+            self._gate.tick(False)
             if verdict.kind != "progress" or verdict.value is None:
                 raise ValueError(f"verdict kind {verdict.kind!r} with value {verdict.value!r} is not a progress "
                                  "value")
@@ -228,3 +249,4 @@ class Scheduler:
     def _reset_tracking(self) -> None:
         self.v_max = -math.inf
         self.t_stag = 0
+        self._gate.clear()

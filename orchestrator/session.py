@@ -148,7 +148,9 @@ class Session:
         self._event("episode_start", instruction=self.scheduler.instruction, mode=str(self.scheduler.mode),
                     scenario=self.status.scenario, seed=self.status.seed, wall=self.status.started_at,
                     scheduler={"tau_succ": self.scheduler.config.tau_succ, "n_stag": self.scheduler.config.n_stag,
-                               "rearm_ticks": self.scheduler.config.rearm_ticks},
+                               "rearm_ticks": self.scheduler.config.rearm_ticks,
+                               "aci_confirm": self.scheduler.config.aci_confirm,
+                               "aci_window": self.scheduler.config.aci_window},
                     session=asdict(self.config))
         if self._stop_reason is not None:  # stopped before it began
             await self._finish("stopped", self._stop_reason)
@@ -214,7 +216,7 @@ class Session:
             "brain_calls": dict(self.status.brain_calls), "preemptions": dict(self.status.preemptions),
             "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
             "no_verdicts": self.scheduler.no_verdicts,
-            "held_ticks": self.scheduler.held_ticks,
+            "held_ticks": self.scheduler.held_ticks, "aci_unconfirmed_ticks": self.scheduler.unconfirmed_ticks,
             "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
             "chunks_discarded": dict(self.chunks_discarded), "final_epoch": self.epoch,
             "degraded": list(self.degraded),
@@ -326,7 +328,12 @@ class Session:
             if verdict.value is not None:
                 self.status.critic_value = verdict.value
                 metrics.CRITIC_VALUE.labels(robot=self.robot).set(verdict.value)
+            held, unconfirmed = self.scheduler.held_ticks, self.scheduler.unconfirmed_ticks
             decision = self.scheduler.on_verdict(verdict)
+            for reason, grew in (("held", self.scheduler.held_ticks > held),
+                                 ("unconfirmed", self.scheduler.unconfirmed_ticks > unconfirmed)):
+                if grew:
+                    metrics.TRIGGERS_WITHHELD.labels(robot=self.robot, reason=reason).inc()
             if decision.trigger is not None:
                 await self._preempt(decision)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))

@@ -3,7 +3,7 @@ oracle Brain, scripted Cerebellum) and the in-process twin agent, over unseen ep
 (outcome, twin success, Brain calls by reason, and for Fallen the frames from the push to the first ``<aci>``
 trigger), and the totals. The closed-loop table of services/critic/learned/README.md comes from it.
 
-    .venv/bin/python scripts/critic-closed-loop.py [--rearm-ticks N] [--json OUT] [SCENARIO:SEED ...]
+    .venv/bin/python scripts/critic-closed-loop.py [--rearm-ticks N] [--aci-confirm N] [--json OUT] [SCENARIO:SEED ...]
 """
 
 from __future__ import annotations
@@ -30,10 +30,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("episodes", nargs="*", default=DEFAULT, help="SCENARIO:SEED (default: the README's 11)")
     parser.add_argument("--rearm-ticks", type=int, default=None, help="the orchestrator's --rearm-ticks")
+    parser.add_argument("--aci-confirm", type=int, default=None, help="the orchestrator's --aci-confirm")
     parser.add_argument("--time-limit", type=float, default=150.0, help="seconds of sim time per episode")
     parser.add_argument("--json", type=Path, default=None, help="write the rows here too")
     args = parser.parse_args()
-    extra = ("--rearm-ticks", str(args.rearm_ticks)) if args.rearm_ticks is not None else ()
+    extra = tuple(arg for flag, value in (("--rearm-ticks", args.rearm_ticks), ("--aci-confirm", args.aci_confirm))
+                  if value is not None for arg in (flag, str(value)))
     rows = []
     with running_stack(Path(tempfile.mkdtemp(prefix="closed-loop-")), None, orchestrator_args=extra) as rt:
         for item in args.episodes:

@@ -8,7 +8,16 @@ import pytest
 from services.critic.learned.calibrate import calibrate_aci_threshold, calibrate_subtask, longest_stall, trigger_error
 from services.critic.learned.data import EpisodeLabels
 from services.critic.learned.labels import Segment
-from services.critic.learned.metrics import EpisodePredictions, OtherAnswers, aci_events, compute, spearman
+from services.critic.learned.metrics import (
+    EpisodePredictions,
+    MetricConfig,
+    OtherAnswers,
+    aci_events,
+    compute,
+    preemptions,
+    spearman,
+)
+from trisystem.aci_gate import GateConfig
 
 
 def _episode(n: int = 100) -> EpisodeLabels:
@@ -56,8 +65,31 @@ def test_late_detection_and_false_alarm_are_counted():
     fig = compute([EpisodePredictions(el, kind, value)])
     assert fig["aci_recall"] == 0.0
     assert fig["false_alarms"] == 1 and aci_events(kind) == [10, 57]
-    caught = EpisodePredictions(el, kind, value, aci_hits={45: True})  # asked past the segment's end and caught
+    # What the Critic said about the accident's subtask (asked past a segment's end too) decides recall.
+    asked = np.zeros(56 - 40)
+    asked[50 - 40:52 - 40] = 1.0
+    caught = EpisodePredictions(el, kind, value, onset_p={45: asked})
     assert compute([caught])["aci_recall"] == 1.0
+
+
+def test_the_metrics_count_what_the_runtime_gate_confirms():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    kind[46] = "anomaly"  # one <aci> at the accident: not confirmed
+    kind[10] = "anomaly"  # one doubtful frame: no preemption
+    kind[20:23] = "anomaly"  # a false alarm, preempted on its second frame and held on the third
+    kind[30] = kind[33] = "anomaly"  # a flicker: two in a window of 5
+    value = np.where(kind == "progress", el.value, -0.5)
+    pred = EpisodePredictions(el, kind, value)
+    assert preemptions(kind[18:24] == "anomaly", GateConfig(2, 2)).tolist() == [0, 0, 0, 1, 2, 0]
+    pairs = compute([pred], config=MetricConfig(gate=GateConfig(confirm=2, window=2)))
+    assert pairs["aci_recall"] == 0.0 and pairs["false_alarms"] == 1 and aci_events(kind, GateConfig(2, 2)) == [21]
+    five = compute([pred], config=MetricConfig(gate=GateConfig(confirm=2, window=5)))
+    assert five["aci_recall"] == 0.0 and five["false_alarms"] == 2 and aci_events(kind, GateConfig(2, 5)) == [21, 33]
+    letter = compute([pred], config=MetricConfig(gate=GateConfig(confirm=1, window=1)))
+    assert letter["aci_recall"] == 1.0 and letter["false_alarms"] == 4
+    kind[52] = kind[55] = "anomaly"  # confirmed on frame 55 = onset + 10: just in time
+    assert compute([EpisodePredictions(el, kind, value)], config=MetricConfig())["aci_recall"] == 1.0
 
 
 def test_an_accident_without_a_recorded_moment_makes_its_whole_attempt_its_zone():
@@ -76,9 +108,9 @@ def test_rethreshold_and_aci_threshold_calibration():
     kind = np.full(100, "progress", dtype=object)
     p = np.full(100, 0.1)
     p[45:50] = 0.85  # the accident
-    p[20] = 0.6  # a doubtful frame: a false alarm at thresholds up to 0.6
-    pred = EpisodePredictions(el, kind, el.value.copy(), {45: False}, p, np.nan_to_num(el.value, nan=-0.5),
-                              {45: 0.85})
+    p[20:22] = 0.6  # two doubtful frames: a false alarm at thresholds up to 0.6
+    pred = EpisodePredictions(el, kind, el.value.copy(), p, np.nan_to_num(el.value, nan=-0.5), {45: p[40:56]},
+                              aci_threshold=1.0)
     assert compute([pred.rethreshold(0.5)])["false_alarms"] == 1
     assert compute([pred.rethreshold(0.7)])["aci_recall"] == 1.0
     assert compute([pred.rethreshold(0.9)])["aci_recall"] == 0.0

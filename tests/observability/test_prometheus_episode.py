@@ -35,6 +35,7 @@ DOCUMENTED = {
         "trisystem_brain_calls": ("counter", {"robot", "reason"}),
         "trisystem_critic_evaluations": ("counter", {"robot"}),
         "trisystem_preemptions": ("counter", {"robot", "reason"}),
+        "trisystem_triggers_withheld": ("counter", {"robot", "reason"}),  # beyond §7: the scheduler's extensions
         "trisystem_chunks_discarded": ("counter", {"robot", "reason"}),
         "trisystem_control_overruns": ("counter", {"robot"}),
         "trisystem_critic_value": ("gauge", {"robot"}),

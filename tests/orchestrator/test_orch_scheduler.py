@@ -37,7 +37,8 @@ def test_defaults_are_the_papers() -> None:
     assert c.n_stag == N_STAG == 180
 
 
-LETTER = SchedulerConfig(rearm_ticks=0)  # Algorithm 1 to the letter: a trigger fires on every tick its condition holds
+# Algorithm 1 to the letter: a trigger fires on every tick its condition holds, <aci> on its first tick.
+LETTER = SchedulerConfig(rearm_ticks=0, aci_confirm=1)
 
 
 def test_without_rearm_a_persisting_condition_fires_on_every_tick() -> None:
@@ -68,7 +69,7 @@ def test_rearm_a_new_subtask_is_a_new_question() -> None:
 
 
 def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
-    s = tri(SchedulerConfig(rearm_ticks=20, n_stag=4))
+    s = tri(SchedulerConfig(rearm_ticks=20, n_stag=4, aci_confirm=1))
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
     s.on_brain_answer(G0)
     assert [s.on_verdict(ANOMALY) for _ in range(3)] == [CONTINUE] * 3
@@ -84,6 +85,25 @@ def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
 def test_rearm_ticks_must_be_whole_and_not_negative() -> None:
     with pytest.raises(ValueError, match="rearm_ticks"):
         SchedulerConfig(rearm_ticks=-1)
+
+
+def test_aci_fires_once_confirmed_within_the_window() -> None:
+    s = tri(SchedulerConfig(aci_confirm=2, aci_window=3, n_stag=20))
+    assert s.on_verdict(ANOMALY) is CONTINUE  # one <aci> tick: not yet
+    assert s.t_stag == 1  # counted as a tick without progress
+    assert [s.on_verdict(progress(-0.5)) for _ in range(2)] == [CONTINUE] * 2
+    assert s.on_verdict(ANOMALY) is CONTINUE  # the first one left the window of 3 ticks
+    assert s.on_verdict(NO_VERDICT) is CONTINUE  # not a tick: the window does not move
+    assert s.on_verdict(progress(-0.5)) is CONTINUE
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"  # two of the last three
+    s.on_brain_answer(G1)
+    assert s.on_verdict(ANOMALY) is CONTINUE  # the window starts afresh after a trigger
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"
+    assert s.triggers == {"anomaly": 2} and s.unconfirmed_ticks == 3
+    with pytest.raises(ValueError, match="aci_confirm"):
+        SchedulerConfig(aci_confirm=0)
+    with pytest.raises(ValueError, match="exceed"):
+        SchedulerConfig(aci_confirm=3, aci_window=2)
 
 
 def test_line1_init() -> None:
@@ -107,7 +127,7 @@ def test_line5_6_tracking() -> None:
 
 
 def test_anomaly_trigger_memory_and_resets() -> None:
-    s = tri()
+    s = tri(LETTER)
     s.on_verdict(progress(-0.5))
     s.on_verdict(progress(-0.6))
     d = s.on_verdict(ANOMALY)
@@ -147,7 +167,7 @@ def test_paper_n_stag_counts_180_ticks() -> None:
 
 
 def test_reset_only_on_stagnation() -> None:
-    s = tri(SchedulerConfig(n_stag=2))
+    s = tri(SchedulerConfig(n_stag=2, aci_confirm=1))
     for verdict in (ANOMALY, progress(-0.01)):
         s.on_brain_answer(G0)
         d = s.on_verdict(verdict)
@@ -156,7 +176,7 @@ def test_reset_only_on_stagnation() -> None:
 
 def test_priority_anomaly_over_completion_and_stagnation() -> None:
     # <aci> carries no V_t, so it can coincide only with a stagnation count already at the limit - 1.
-    s = tri(SchedulerConfig(n_stag=2))
+    s = tri(SchedulerConfig(n_stag=2, aci_confirm=1))
     s.on_verdict(progress(-0.5))
     s.on_verdict(progress(-0.5))  # t_stag = 1: the next non-improving tick would stagnate
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
@@ -248,7 +268,7 @@ def test_tri_mode_needs_no_brain_per_chunk() -> None:
 
 
 def test_trigger_counts() -> None:
-    s = tri(SchedulerConfig(n_stag=1))
+    s = tri(SchedulerConfig(n_stag=1, aci_confirm=1))
     s.on_verdict(ANOMALY)
     s.on_brain_answer(G0)
     s.on_verdict(progress(-0.01))

@@ -141,6 +141,9 @@ def test_tri_episode_with_a_fallen_cup(tmp_path: Path) -> None:
                 assert metric("trisystem_brain_calls_total", robot="tri1", reason="start") == 1
                 assert metric("trisystem_brain_calls_total", robot="tri1", reason="completed") == 4
                 assert metric("trisystem_preemptions_total", robot="tri1", reason="anomaly") == 1
+                # The first <aci> tick only starts the run: the accident fires on the second (aci_confirm 2).
+                assert summary["aci_unconfirmed_ticks"] == 1
+                assert metric("trisystem_triggers_withheld_total", robot="tri1", reason="unconfirmed") == 1
                 assert metric("trisystem_critic_evaluations_total", robot="tri1") == summary["critic_evaluations"]
                 assert metric("trisystem_epoch", robot="tri1") == status.epoch
                 assert metric("trisystem_rpc_seconds_count", robot="tri1", service="brain", method="Plan") == 6

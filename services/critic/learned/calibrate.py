@@ -9,7 +9,8 @@ on which no candidate ever fires, keeps the paper's default.
 
 aci_threshold (one for all subtasks): the share of ``<aci>`` among the verdict tokens from which the Critic answers
 ``<aci>``. Candidates ``ACI_THRESHOLDS`` are scored on the validation episodes by ``<aci>`` recall minus false alarms
-per episode (one missed accident weighs as much as one false preemption per episode); ties go to the higher recall
+per episode, both counted through the runtime's ``<aci>`` gate (``metrics``; one missed accident weighs as much as
+one false preemption per episode); ties go to the higher recall
 (a missed accident is the costlier error), then to the higher threshold. Without accidents in the validation
 episodes the default 0.5 stays.
 

@@ -37,20 +37,20 @@ def checkpoint_labels(path: Path) -> tuple[LabelConfig, dict[str, float], str]:
 def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: int = 32,
                     decode: DecodeConfig = DEFAULT_DECODE, recall_window: int = 10,
                     other_stride: int = 5) -> EpisodePredictions:
-    """The Critic's verdict on every labeled frame of one episode, plus whether each accident was caught within
-    ``recall_window`` frames (asking the accident's subtask past its segment's end, as the runtime would), plus,
-    on every ``other_stride``-th frame, the questions about each subtask that does not run there but has a target
-    (0 = none)."""
+    """The Critic's verdict on every labeled frame of one episode, plus each accident's ``<aci>`` shares up to
+    ``recall_window`` frames past its onset (asking the accident's subtask past its segment's end, as the runtime
+    would), plus, on every ``other_stride``-th frame, the questions about each subtask that does not run there but
+    has a target (0 = none)."""
     kind = np.full(el.length, "", dtype=object)
     value = np.full(el.length, np.nan)
     p_aci = np.zeros(el.length)
     bin_value = np.full(el.length, np.nan)
     extra: dict[int, list[int]] = {}  # frame -> onsets whose subtask must be asked there (past a segment's end)
-    aci_max: dict[int, float] = {}
+    asked: dict[int, dict[int, float]] = {}  # onset -> frame -> p_aci of those questions
     onset_subtask: dict[int, str] = {}
     for seg in el.segments:
         if seg.onset is not None:
-            aci_max[seg.onset] = 0.0
+            asked[seg.onset] = {}
             onset_subtask[seg.onset] = seg.subtask
             for f in range(seg.onset, min(el.length, seg.onset + recall_window + 1)):
                 if f >= seg.end and el.subtask[f] != seg.subtask:
@@ -66,7 +66,7 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
             if why == "other":
                 other.append((f, g, r.verdict.kind, np.nan if r.verdict.value is None else r.verdict.value))
             elif why == "onset":
-                aci_max[onset] = max(aci_max[onset], p)
+                asked[onset][f] = p
             else:
                 kind[f] = r.verdict.kind
                 p_aci[f] = p
@@ -86,15 +86,13 @@ def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: 
             flush()
     if buf:
         flush()
-    for seg in el.segments:
-        if seg.onset is not None:
-            stop = min(seg.end, seg.onset + recall_window + 1)
-            aci_max[seg.onset] = max(aci_max[seg.onset], float(p_aci[seg.onset:stop].max(initial=0.0)))
-    hits = {o: m >= decode.aci_threshold for o, m in aci_max.items()}
+    onset_p = {seg.onset: np.array([asked[seg.onset].get(f, p_aci[f])
+                                    for f in range(seg.start, min(el.length, seg.onset + recall_window + 1))])
+               for seg in el.segments if seg.onset is not None}
     frames, subtasks, kinds, values = zip(*other, strict=True) if other else ((), (), (), ())
     answers = OtherAnswers(np.array(frames, dtype=int), tuple(subtasks), np.array(kinds, dtype=object),
                            np.array(values, dtype=float))
-    return EpisodePredictions(el, kind, value, hits, p_aci, bin_value, aci_max, answers)
+    return EpisodePredictions(el, kind, value, p_aci, bin_value, onset_p, decode.aci_threshold, answers)
 
 
 def measure_latency(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, n: int = 200) -> dict[str, float]:

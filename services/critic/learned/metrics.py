@@ -4,12 +4,15 @@
   completed true segment (frames where the Critic gave a progress verdict; at least ``min_frames``), averaged
   over segments. A segment whose predictions are constant scores 0 (no ordering information).
 - value MAE: mean |V_pred - V_true| over frames whose target is a bin and whose verdict is progress.
-- ``<aci>`` recall: an accident (the onset of an anomalous segment, ``labels``) is caught when the Critic, asked
-  about that segment's subtask, says ``<aci>`` on a frame in [onset, onset + recall_window]. Frames past the
-  segment's end are asked about the same subtask too, as the runtime keeps asking until the Critic fires
-  (``EpisodePredictions.aci_hits``).
-- false alarms: an ``<aci>`` *event* is a run of consecutive ``<aci>`` verdicts (the runtime preempts on its first
-  frame); it is false when it starts outside every accident zone. The zone of an accident whose moment the recording
+- The runtime preempts on an ``<aci>`` that its gate confirms (``trisystem.aci_gate``: ``confirm`` of the last
+  ``window`` verdicts were ``<aci>``; the scheduler's defaults) and then holds while the ``<aci>`` run goes on; the
+  metrics run the same gate over the per-frame verdicts (``preemptions``).
+- ``<aci>`` recall: an accident (the onset of an anomalous segment, ``labels``) is caught when the runtime would be
+  preempting on it: the Critic, asked about that segment's subtask, has a confirmed (or held) ``<aci>`` on a frame
+  in [onset, onset + recall_window]. Frames past the segment's end are asked about the same subtask too, as the
+  runtime keeps asking until the Critic fires (``EpisodePredictions.onset_p``).
+- false alarms: an ``<aci>`` *event* is a preemption (the frame the gate confirms an ``<aci>``, not held); it is false
+  when it lies outside every accident zone. The zone of an accident whose moment the recording
   pins (a drop, the push) is [onset, segment end + recall_window); an accident without a recorded moment (a missed
   grasp: the attempt is aimed off from its start) makes the whole failing attempt its zone, [segment start, end +
   recall_window). Reported per episode; ``aci_before_window`` counts the events inside such attempts but before
@@ -24,6 +27,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -32,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from services.critic.learned.data import EpisodeLabels, completed_segments
+from trisystem.aci_gate import AciGate, GateConfig
 from trisystem.progress import TAU_SUCC
 
 
@@ -86,25 +91,25 @@ class EpisodePredictions:
     labels: EpisodeLabels
     kind: np.ndarray  # (T,) object: "progress" | "anomaly" | "no_verdict" | "" (frame not evaluated)
     value: np.ndarray  # (T,) float: the predicted V where kind == "progress", else NaN
-    aci_hits: dict[int, bool] | None = None  # onset -> caught, when frames past the segment end were asked too
     p_aci: np.ndarray | None = None  # (T,) share of <aci> among the verdict tokens (for re-thresholding)
     bin_value: np.ndarray | None = None  # (T,) V of the most likely bin, whatever the kind
-    aci_max: dict[int, float] | None = None  # onset -> max p_aci over its recall window
+    # onset -> p_aci of its segment's subtask on frames [segment start, onset + recall_window], also past the
+    # segment's end (asked as the runtime would): what recall is measured on
+    onset_p: dict[int, np.ndarray] | None = None
+    aci_threshold: float = 0.5  # the p_aci from which the verdicts in ``kind`` are <aci>
     other: OtherAnswers | None = None  # questions about subtasks that do not run on the frame
 
     def rethreshold(self, threshold: float) -> EpisodePredictions:
         """The verdicts this episode would get with ``aci_threshold = threshold`` (needs the diagnostics)."""
-        if self.p_aci is None or self.bin_value is None or self.aci_max is None:
-            raise ValueError("rethreshold needs p_aci, bin_value and aci_max")
+        if self.p_aci is None or self.bin_value is None:
+            raise ValueError("rethreshold needs p_aci and bin_value")
         decided = (self.kind == "progress") | (self.kind == "anomaly")
         aci = decided & (self.p_aci >= threshold)
         kind = self.kind.copy()
         kind[decided] = "progress"
         kind[aci] = "anomaly"
         value = np.where(decided & ~aci, self.bin_value, np.nan)
-        hits = {o: m >= threshold for o, m in self.aci_max.items()}
-        return EpisodePredictions(self.labels, kind, value, hits, self.p_aci, self.bin_value, self.aci_max,
-                                  self.other)
+        return dataclasses.replace(self, kind=kind, value=value, aci_threshold=threshold)
 
     def __post_init__(self) -> None:
         n = self.labels.length
@@ -126,16 +131,39 @@ def other_subtask_figures(true: np.ndarray, kind: np.ndarray, value: np.ndarray,
     }
 
 
+RUNTIME_GATE = GateConfig()  # the scheduler's defaults
+LETTER_GATE = GateConfig(confirm=1, window=1)  # Algorithm 1: every <aci> run preempts on its first frame
+
+
 @dataclass(frozen=True)
 class MetricConfig:
     recall_window: int = 10
     min_frames: int = 5
+    gate: GateConfig = RUNTIME_GATE  # the runtime's <aci> confirmation
 
 
-def aci_events(kind: np.ndarray) -> list[int]:
-    """First frames of runs of consecutive ``<aci>`` verdicts."""
-    a = kind == "anomaly"
-    return [int(i) for i in np.flatnonzero(a & ~np.concatenate([[False], a[:-1]]))]
+def preemptions(aci: np.ndarray, gate: GateConfig = RUNTIME_GATE) -> np.ndarray:
+    """Per frame of a verdict stream (``aci``: the verdict was ``<aci>``): 1 where the runtime preempts on an
+    ``<aci>``, 2 where it holds that preemption (the ``<aci>`` run goes on), else 0."""
+    state = np.zeros(len(aci), dtype=int)
+    g = AciGate(gate)
+    held = False
+    for f, a in enumerate(np.asarray(aci, dtype=bool)):
+        confirmed = g.tick(bool(a))
+        if not a:
+            held = False
+        elif held:
+            state[f] = 2
+        elif confirmed:
+            state[f] = 1
+            held = True
+            g.clear()
+    return state
+
+
+def aci_events(kind: np.ndarray, gate: GateConfig = LETTER_GATE) -> list[int]:
+    """The frames on which the runtime preempts on ``<aci>`` (by default, the paper's: where each run starts)."""
+    return [int(i) for i in np.flatnonzero(preemptions(kind == "anomaly", gate) == 1)]
 
 
 def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None = None,
@@ -182,16 +210,18 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
             if seg.onset is None:
                 continue
             onsets += 1
-            if p.aci_hits is not None and seg.onset in p.aci_hits:
-                caught += int(p.aci_hits[seg.onset])
+            if p.onset_p is not None and seg.onset in p.onset_p:
+                asked = p.onset_p[seg.onset] >= p.aci_threshold
             else:
-                caught += int((p.kind[seg.onset:min(seg.end, seg.onset + config.recall_window + 1)] == "anomaly").any())
+                asked = p.kind[seg.start:seg.end] == "anomaly"
+            first = seg.onset - seg.start
+            caught += int(preemptions(asked, config.gate)[first:first + config.recall_window + 1].any())
             if seg.onset_recorded:
                 zone[seg.onset:seg.end + config.recall_window] = True
             else:  # no recorded moment: the whole failing attempt
                 zone[seg.start:seg.end + config.recall_window] = True
                 early[seg.start:seg.onset] = True
-        events = aci_events(p.kind)
+        events = aci_events(p.kind, config.gate)
         false_alarms += sum(1 for f in events if not zone[f])
         before_window += sum(1 for f in events if early[f])
         for seg in done:
