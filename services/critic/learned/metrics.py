@@ -144,7 +144,8 @@ class MetricConfig:
 
 def preemptions(aci: np.ndarray, gate: GateConfig = RUNTIME_GATE) -> np.ndarray:
     """Per frame of a verdict stream (``aci``: the verdict was ``<aci>``): 1 where the runtime preempts on an
-    ``<aci>``, 2 where it holds that preemption (the ``<aci>`` run goes on), else 0."""
+    ``<aci>``, 2 where it holds that preemption (the ``<aci>`` run goes on; the scheduler's ``rearm_ticks`` limit on
+    holding is not modelled), else 0."""
     state = np.zeros(len(aci), dtype=int)
     g = AciGate(gate)
     held = False
