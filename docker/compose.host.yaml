@@ -28,7 +28,7 @@ services:
   critic:
     <<: *host
     ports: !reset []
-    command: ["serve", "critic", "--backend", "${TRISYSTEM_CRITIC_BACKEND:-oracle}",
+    command: ["serve", "critic", "--backend", "${TRISYSTEM_CRITIC_BACKEND:-florence2}",
               "--host", "127.0.0.1", "--port", "8713", "--metrics-port", "9713"]
 
   orchestrator:

@@ -70,7 +70,7 @@ services:
 
   critic:
     <<: *trisystem
-    command: ["serve", "critic", "--backend", "${TRISYSTEM_CRITIC_BACKEND:-oracle}",
+    command: ["serve", "critic", "--backend", "${TRISYSTEM_CRITIC_BACKEND:-florence2}",
               "--host", "0.0.0.0", "--port", "8713", "--metrics-port", "9713"]
     ports: ["127.0.0.1:8713:8713", "127.0.0.1:9713:9713"]
     healthcheck:

@@ -155,8 +155,9 @@ say "stack healthy in $healthy_s s"
 compose ps --format 'table {{.Service}}\t{{.Status}}' | sed 's/^/  /'
 
 # ---------------------------------------------------------------------------------------------------- episode
+# The compose default Critic is the learned one (florence2 on the image's models/critic/tiny).
 python3 scripts/compose_episode.py --token-file "$TMP/token" --scenario "$SCENARIO" --seed "$SEED" \
-  --json "$TMP/episode.json" || episode_failed=1
+  --critic-backend "${TRISYSTEM_CRITIC_BACKEND:-florence2}" --json "$TMP/episode.json" || episode_failed=1
 if [ -n "${episode_failed:-}" ]; then
   say "logs of the orchestrator and the agent (last 40 lines each):"
   compose logs --no-color --tail 40 orchestrator agent 2>&1 | sed 's/^/  /'

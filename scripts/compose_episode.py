@@ -6,8 +6,9 @@ Used by scripts/compose-test.sh against the containers, but it only needs the UR
 
 Steps: wait for the robot agent to connect (GET /api/robots), start a task (POST /api/tasks with the bearer token),
 poll GET /api/tasks/{id} until it is done, then query Prometheus until
-``sum by (reason) (trisystem_brain_calls_total)`` equals the task's Brain calls by reason. Prints the figures and
-writes them as JSON with ``--json``. Exit 0 only when the episode succeeded and the counters match.
+``sum by (reason) (trisystem_brain_calls_total)`` equals the task's Brain calls by reason, and read which backend
+each model server runs (``trisystem_server_info``). Prints the figures and writes them as JSON with ``--json``.
+Exit 0 only when the episode succeeded, the counters match and (``--critic-backend``) the Critic is the one named.
 Standard library only: it runs with the host's python3, outside the project's venv.
 """
 
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 BRAIN_QUERY = "sum by (reason) (trisystem_brain_calls_total)"
+BACKEND_QUERY = "trisystem_server_info"
 
 
 @dataclass(frozen=True)
@@ -89,13 +91,22 @@ def run_task(stack: Stack, robot: str, scenario: str, seed: int, mode: str, time
         time.sleep(2.0)
 
 
+def prometheus_query(stack: Stack, query: str) -> list[dict[str, Any]]:
+    """The result vector of an instant PromQL query."""
+    reply = request(f"{stack.prometheus}/api/v1/query?" + urllib.parse.urlencode({"query": query}))
+    if reply.get("status") != "success":
+        raise RuntimeError(f"Prometheus query {query!r} failed: {reply}")
+    return list(reply["data"]["result"])
+
+
 def prometheus_brain_calls(stack: Stack) -> dict[str, int]:
     """Brain calls by reason as Prometheus has scraped them."""
-    url = f"{stack.prometheus}/api/v1/query?" + urllib.parse.urlencode({"query": BRAIN_QUERY})
-    reply = request(url)
-    if reply.get("status") != "success":
-        raise RuntimeError(f"Prometheus query {BRAIN_QUERY!r} failed: {reply}")
-    return {r["metric"].get("reason", ""): int(float(r["value"][1])) for r in reply["data"]["result"]}
+    return {r["metric"].get("reason", ""): int(float(r["value"][1])) for r in prometheus_query(stack, BRAIN_QUERY)}
+
+
+def serving_backends(stack: Stack) -> dict[str, str]:
+    """Service -> the backend its model server runs, from ``trisystem_server_info``."""
+    return {r["metric"]["service"]: r["metric"]["backend"] for r in prometheus_query(stack, BACKEND_QUERY)}
 
 
 def wait_for_counters(stack: Stack, expected: dict[str, int], timeout_s: float) -> dict[str, int]:
@@ -127,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect-timeout", type=float, default=120.0, help="seconds for the agent to connect")
     parser.add_argument("--task-timeout", type=float, default=900.0, help="seconds for the episode")
     parser.add_argument("--scrape-timeout", type=float, default=60.0, help="seconds for Prometheus to catch up")
+    parser.add_argument("--critic-backend", default=None, help="fail unless the Critic server runs this backend")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = parser.parse_args(argv)
     token = args.token_file.read_text().strip()
@@ -139,11 +151,13 @@ def main(argv: list[str] | None = None) -> int:
     task = run_task(stack, args.robot, args.scenario, args.seed, args.mode, args.task_timeout)
     scraped = wait_for_counters(stack, task["brain_calls"], args.scrape_timeout)
     counters_match = scraped == {k: v for k, v in task["brain_calls"].items() if v}
+    backends = serving_backends(stack)
     figures = {
         "task_id": task["id"], "scenario": args.scenario, "seed": args.seed, "mode": args.mode,
         "state": task["state"], "reason": task["reason"], "twin_success": task["twin_success"],
         "episode_wall_s": task["wall_s"], "brain_calls": task["brain_calls"], "preemptions": task["preemptions"],
         "prometheus_brain_calls": scraped, "counters_match": counters_match, "run_dir": task["run_dir"],
+        "backends": backends,
     }
     print("compose_episode: " + json.dumps(figures, sort_keys=True), flush=True)
     if args.json is not None:
@@ -156,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         problems.append("the twin's privileged truth says the task was not achieved")
     if not counters_match:
         problems.append(f"Prometheus Brain calls by reason {scraped} != the task's {task['brain_calls']}")
+    if args.critic_backend is not None and backends.get("critic") != args.critic_backend:
+        problems.append(f"the Critic runs {backends.get('critic')!r}, not {args.critic_backend!r}")
     for p in problems:
         print(f"compose_episode: FAIL: {p}", file=sys.stderr)
     return 1 if problems else 0

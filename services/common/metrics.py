@@ -25,8 +25,9 @@ MODEL_SECONDS_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0
 
 
 class ServerMetrics:
-    """``trisystem_model_seconds{service}``, ``trisystem_server_requests_total{service,method,code}`` and
-    ``trisystem_server_ready{service}``, plus the process collectors."""
+    """``trisystem_model_seconds{service}``, ``trisystem_server_requests_total{service,method,code}``,
+    ``trisystem_server_ready{service}`` and ``trisystem_server_info{service,backend,checkpoint_sha256,
+    reads_privileged}`` (1 for the backend serving, once loaded), plus the process collectors."""
 
     def __init__(self, service: str) -> None:
         self.service = service
@@ -42,7 +43,14 @@ class ServerMetrics:
             ["service", "method", "code"], registry=self.registry)
         self.ready = Gauge("trisystem_server_ready", "1 once the backend is loaded and warmed up, else 0",
                            ["service"], registry=self.registry).labels(service=service)
+        self._info = Gauge("trisystem_server_info", "1 for the backend this server runs (labels from its model card)",
+                           ["service", "backend", "checkpoint_sha256", "reads_privileged"], registry=self.registry)
         self._http: WSGIServer | None = None
+
+    def describe(self, backend: str, checkpoint_sha256: str, reads_privileged: bool) -> None:
+        """Publish which backend serves (after it loaded): a dashboard tells a learned model from an oracle."""
+        self._info.labels(service=self.service, backend=backend, checkpoint_sha256=checkpoint_sha256,
+                          reads_privileged=str(reads_privileged).lower()).set(1)
 
     def count(self, method: str, code: str) -> None:
         """Count one finished request with its status code name ("OK", "INVALID_ARGUMENT", ...)."""

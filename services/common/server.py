@@ -216,6 +216,7 @@ class ModelServer:
             return
         self.load_seconds = time.monotonic() - t0
         self._ready = True
+        self.metrics.describe(self.card.backend, self.card.checkpoint_sha256, self.card.reads_privileged)
         self.metrics.ready.set(1)
         for name in (health.OVERALL_HEALTH, self.service.grpc_name):
             await self._health.set(name, health_pb2.HealthCheckResponse.SERVING)

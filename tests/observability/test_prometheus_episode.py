@@ -44,7 +44,9 @@ DOCUMENTED = {
         "trisystem_rpc_seconds": ("histogram", {"robot", "service", "method"}),
         "trisystem_control_period_seconds": ("histogram", {"robot"}),
     },
-    "server": {"trisystem_model_seconds": ("histogram", {"service"})},
+    "server": {"trisystem_model_seconds": ("histogram", {"service"}),
+               # beyond §7: which backend serves
+               "trisystem_server_info": ("gauge", {"service", "backend", "checkpoint_sha256", "reads_privileged"})},
 }
 SUFFIXES = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum"), "gauge": ("",)}
 

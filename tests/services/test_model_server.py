@@ -249,6 +249,9 @@ def test_metrics_expose_model_seconds_and_request_codes(critic: RunningServer) -
     invalid = 'trisystem_server_requests_total{code="INVALID_ARGUMENT",method="Evaluate",service="critic"}'
     assert _metric(after, invalid) - _metric(before, invalid) == 1
     assert 'trisystem_server_ready{service="critic"} 1.0' in after
+    info = [line for line in after.splitlines() if line.startswith("trisystem_server_info{")]
+    assert len(info) == 1 and 'service="critic"' in info[0] and 'backend="halfway"' in info[0], info
+    assert 'reads_privileged="false"' in info[0] and info[0].endswith(" 1.0"), info
 
 
 def test_concurrent_requests_all_answer(critic: RunningServer) -> None:
