@@ -38,11 +38,11 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--tau-succ", type=float, default=TAU_SUCC, help="completion threshold on V_t")
     parser.add_argument("--n-stag", type=int, default=N_STAG, help="stagnation limit, critic ticks")
     parser.add_argument("--rearm-ticks", type=int, default=SchedulerConfig.rearm_ticks,
-                        help="ticks a fired trigger is held while its condition persists (0: fire on every tick, "
-                        "Algorithm 1 to the letter)")
+                        help="ticks a fired trigger is held while its condition persists (0: fire on every tick, as "
+                        "Algorithm 1 does)")
     parser.add_argument("--aci-confirm", type=int, default=SchedulerConfig.aci_confirm,
-                        help="<aci> ticks among the last --aci-window before the accident trigger fires (1: Algorithm "
-                        "1 to the letter)")
+                        help="<aci> ticks among the last --aci-window before the accident trigger fires (1: on the "
+                        "first, as Algorithm 1 does)")
     parser.add_argument("--aci-window", type=int, default=SchedulerConfig.aci_window,
                         help="critic ticks over which --aci-confirm counts")
     parser.add_argument("--thresholds", type=Path, default=None,

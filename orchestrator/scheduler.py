@@ -17,7 +17,8 @@ Read it beside the paper's Algorithm 1 (and §3.4, "Dynamic Preemption Logic"); 
 The scheduler decides; the caller (``orchestrator.session``) does what a ``Decision`` says: flush the buffer A (an epoch
 bump), reset the robot, query the Brain with m. One ``on_verdict`` call is one critic tick, so N_stag counts ticks.
 
-One extension, ``SchedulerConfig.rearm_ticks`` (20 by default; 0 is Algorithm 1 to the letter): once ``<aci>`` or
+Two extensions, each turned off by one setting (``rearm_ticks`` 0 with ``aci_confirm`` 1 is Algorithm 1 to the
+letter). First, ``SchedulerConfig.rearm_ticks`` (20 by default; 0: off): once ``<aci>`` or
 "g completed" has fired, the same condition on the following ticks (the ``<aci>`` run goes on; V_t stays above
 tau_succ after the Brain answered g again, i.e. it disagrees) is held for up to ``rearm_ticks`` ticks instead of
 firing on every one; a tick on which the condition does not hold re-arms it, and so does a Brain answer naming a
@@ -27,8 +28,8 @@ with the committed tiny Critic on 11 unseen twin episodes: 2 201 Brain calls (up
 letter, 285 with ``rearm_ticks`` 20 (``services/critic/learned/README.md``). Held ``<aci>`` ticks count toward
 t_stag (no progress seen).
 
-A second, ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``: 2 of 5 by default;
-``aci_confirm`` 1 is the letter): l.8 fires on an ``<aci>`` once that many of the last ``aci_window`` critic ticks
+Second, ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``: 2 of 5 by default;
+``aci_confirm`` 1: off): l.8 fires on an ``<aci>`` once that many of the last ``aci_window`` critic ticks
 since the last trigger said ``<aci>``; an unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why:
 many of a learned Critic's false ``<aci>`` are single ticks, while a real accident keeps coming back. Measured
 offline on 16 held-out twin episodes with the committed Critic (``services/critic/learned/README.md``), its
