@@ -59,6 +59,7 @@ from trisystem.vocabulary import Vocabulary
 
 Trigger = Literal["anomaly", "completed", "stagnation"]
 BrainReason = Literal["start", "completed", "anomaly", "stagnation", "chunk"]
+Withheld = Literal["held", "unconfirmed"]
 
 
 class Mode(StrEnum):
@@ -116,12 +117,14 @@ class BrainQuery:
 
 @dataclass(frozen=True)
 class Decision:
-    """What one critic tick asks for. ``trigger`` None: keep executing. Otherwise flush A, reset the robot if
-    ``reset_robot``, and query the Brain with ``memory``."""
+    """What one critic tick asks for. ``trigger`` None: keep executing (``withheld`` says when a trigger's condition
+    held but an extension kept it back: ``held`` by rearm_ticks, ``unconfirmed`` by the <aci> gate). Otherwise flush
+    A, reset the robot if ``reset_robot``, and query the Brain with ``memory``."""
 
     trigger: Trigger | None = None
     memory: str | None = None
     reset_robot: bool = False
+    withheld: Withheld | None = None
 
     @property
     def brain_query(self) -> BrainQuery | None:
@@ -132,6 +135,8 @@ class Decision:
 
 
 CONTINUE = Decision()
+HELD = Decision(withheld="held")
+UNCONFIRMED = Decision(withheld="unconfirmed")
 
 
 class Scheduler:
@@ -207,10 +212,14 @@ class Scheduler:
             return CONTINUE
         self.ticks += 1
         g = self.subtask
+        outcome = CONTINUE
         if verdict.kind == "anomaly":  # y_t == <aci>: no V_t this tick, so l.5-l.6 do not apply
             if not self._gate.tick(True):
                 self.unconfirmed_ticks += 1
-            elif not self._holds("anomaly"):
+                outcome = UNCONFIRMED
+            elif self._holds("anomaly"):
+                outcome = HELD
+            else:
                 return self._preempt("anomaly", self.vocab.memory_accident)  # l.8-l.9
             self.t_stag += 1  # not confirmed yet, or the same <aci> run: no progress seen
         else:
@@ -224,11 +233,13 @@ class Scheduler:
             done = v_t > self.config.tau_for(g)
             if self.held == "anomaly" or (self.held == "completed" and not done):
                 self.held = None  # the condition cleared: armed again
-            if done and not self._holds("completed"):  # l.10
-                return self._preempt("completed", self.vocab.completed(g))  # l.11
+            if done:  # l.10
+                if not self._holds("completed"):
+                    return self._preempt("completed", self.vocab.completed(g))  # l.11
+                outcome = HELD
         if self.t_stag >= self.config.n_stag_for(g):  # l.12
             return self._preempt("stagnation", self.vocab.memory_stagnation, reset_robot=True)  # l.13
-        return CONTINUE
+        return outcome
 
     def _preempt(self, trigger: Trigger, memory: str, reset_robot: bool = False) -> Decision:
         """l.16-l.17: a trigger fired: A <- {}, V_max <- -inf, t_stag <- 0; the caller queries the Brain (l.18)."""

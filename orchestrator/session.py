@@ -328,12 +328,9 @@ class Session:
             if verdict.value is not None:
                 self.status.critic_value = verdict.value
                 metrics.CRITIC_VALUE.labels(robot=self.robot).set(verdict.value)
-            held, unconfirmed = self.scheduler.held_ticks, self.scheduler.unconfirmed_ticks
             decision = self.scheduler.on_verdict(verdict)
-            for reason, grew in (("held", self.scheduler.held_ticks > held),
-                                 ("unconfirmed", self.scheduler.unconfirmed_ticks > unconfirmed)):
-                if grew:
-                    metrics.TRIGGERS_WITHHELD.labels(robot=self.robot, reason=reason).inc()
+            if decision.withheld is not None:
+                metrics.TRIGGERS_WITHHELD.labels(robot=self.robot, reason=decision.withheld).inc()
             if decision.trigger is not None:
                 await self._preempt(decision)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))

@@ -3,7 +3,9 @@ oracle Brain, scripted Cerebellum) and the in-process twin agent, over unseen ep
 (outcome, twin success, Brain calls by reason, and for Fallen the frames from the push to the first ``<aci>``
 trigger), and the totals. The closed-loop table of services/critic/learned/README.md comes from it.
 
-    .venv/bin/python scripts/critic-closed-loop.py [--rearm-ticks N] [--aci-confirm N] [--json OUT] [SCENARIO:SEED ...]
+    .venv/bin/python scripts/critic-closed-loop.py [--orchestrator "OPTIONS"] [--json OUT] [SCENARIO:SEED ...]
+
+e.g. ``--orchestrator "--rearm-ticks 0 --aci-confirm 1"`` for Algorithm 1 to the letter.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import tempfile
 from pathlib import Path
@@ -29,15 +32,13 @@ DEFAULT = [f"fallen:{s}" for s in range(2000, 2005)] + [f"{sc}:{s}" for sc in ("
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("episodes", nargs="*", default=DEFAULT, help="SCENARIO:SEED (default: the README's 11)")
-    parser.add_argument("--rearm-ticks", type=int, default=None, help="the orchestrator's --rearm-ticks")
-    parser.add_argument("--aci-confirm", type=int, default=None, help="the orchestrator's --aci-confirm")
+    parser.add_argument("--orchestrator", default="", help="extra `trisystem orchestrator` options, one string")
     parser.add_argument("--time-limit", type=float, default=150.0, help="seconds of sim time per episode")
     parser.add_argument("--json", type=Path, default=None, help="write the rows here too")
     args = parser.parse_args()
-    extra = tuple(arg for flag, value in (("--rearm-ticks", args.rearm_ticks), ("--aci-confirm", args.aci_confirm))
-                  if value is not None for arg in (flag, str(value)))
     rows = []
-    with running_stack(Path(tempfile.mkdtemp(prefix="closed-loop-")), None, orchestrator_args=extra) as rt:
+    home = Path(tempfile.mkdtemp(prefix="closed-loop-"))
+    with running_stack(home, None, orchestrator_args=tuple(shlex.split(args.orchestrator))) as rt:
         for item in args.episodes:
             scenario, seed = item.split(":")
             push = scenarios.generate(scenario, int(seed)).push
@@ -45,7 +46,7 @@ def main() -> int:
             s = ep.summary
             row = {"scenario": scenario, "seed": int(seed), "outcome": s["outcome"], "twin_success": s["twin_success"],
                    "sim_time": round(s["sim_time_s"], 1), "brain_calls": s["brain_calls"],
-                   "held_ticks": s["held_ticks"]}
+                   "held_ticks": s["held_ticks"], "aci_unconfirmed_ticks": s["aci_unconfirmed_ticks"]}
             pushed_at = rt.robot.env.push_started_at if push is not None else None
             if pushed_at is not None:
                 frames = [(r["sim_time"] - pushed_at) * CONTROL_HZ for r in ep.of_type("trigger")

@@ -142,12 +142,9 @@ def router(orch: Orchestrator, token: str | None = None) -> APIRouter:
         numbered above it, so nothing between a status snapshot and the stream is lost."""
         if finished(task_id):
             return
+        # finished() is True for a forgotten task, and nothing awaits between it and subscribe(): the task is known.
         resume = last_event_id if last_event_id is not None else after
-        try:
-            events = orch.subscribe(task_id, after=resume)
-        except UnknownTask:  # forgotten since the dependency checked it: it is long over
-            return
-        async for event in events:
+        async for event in orch.subscribe(task_id, after=resume):
             # One SSE event type ("message"): the event dict carries its own "type", so new types need no page change.
             yield ServerSentEvent(data=finite(event), id=str(event["seq"]))
             # The last event of a task is the "task" event of its final state (it follows "episode_end").

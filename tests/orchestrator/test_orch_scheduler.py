@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from orchestrator.scheduler import CONTINUE, BrainQuery, Mode, Scheduler, SchedulerConfig
+from orchestrator.scheduler import CONTINUE, HELD, UNCONFIRMED, BrainQuery, Mode, Scheduler, SchedulerConfig
 from services.critic.backend import Verdict
 from trisystem import vocabulary
 from trisystem.progress import N_STAG, TAU_SUCC, value_to_bin
@@ -53,7 +53,7 @@ def test_rearm_holds_a_rejected_completion_until_v_drops_or_rearm_ticks_pass() -
     s = tri(SchedulerConfig(rearm_ticks=3))
     assert s.on_verdict(progress(-0.01)).trigger == "completed"
     s.on_brain_answer(G0)  # rejected: the Brain names the same subtask
-    assert [s.on_verdict(progress(-0.01)) for _ in range(3)] == [CONTINUE] * 3
+    assert [s.on_verdict(progress(-0.01)) for _ in range(3)] == [HELD] * 3
     assert s.held_ticks == 3
     assert s.on_verdict(progress(-0.01)).trigger == "completed"  # held long enough: fires again
     s.on_brain_answer(G0)
@@ -72,7 +72,7 @@ def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
     s = tri(SchedulerConfig(rearm_ticks=20, n_stag=4, aci_confirm=1))
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
     s.on_brain_answer(G0)
-    assert [s.on_verdict(ANOMALY) for _ in range(3)] == [CONTINUE] * 3
+    assert [s.on_verdict(ANOMALY) for _ in range(3)] == [HELD] * 3
     assert s.t_stag == 3
     assert s.on_verdict(ANOMALY).trigger == "stagnation"  # no progress seen for N_stag ticks
     s.on_brain_answer(G0)
@@ -89,15 +89,15 @@ def test_rearm_ticks_must_be_whole_and_not_negative() -> None:
 
 def test_aci_fires_once_confirmed_within_the_window() -> None:
     s = tri(SchedulerConfig(aci_confirm=2, aci_window=3, n_stag=20))
-    assert s.on_verdict(ANOMALY) is CONTINUE  # one <aci> tick: not yet
+    assert s.on_verdict(ANOMALY) is UNCONFIRMED  # one <aci> tick: not yet
     assert s.t_stag == 1  # counted as a tick without progress
     assert [s.on_verdict(progress(-0.5)) for _ in range(2)] == [CONTINUE] * 2
-    assert s.on_verdict(ANOMALY) is CONTINUE  # the first one left the window of 3 ticks
+    assert s.on_verdict(ANOMALY) is UNCONFIRMED  # the first one left the window of 3 ticks
     assert s.on_verdict(NO_VERDICT) is CONTINUE  # not a tick: the window does not move
     assert s.on_verdict(progress(-0.5)) is CONTINUE
     assert s.on_verdict(ANOMALY).trigger == "anomaly"  # two of the last three
     s.on_brain_answer(G1)
-    assert s.on_verdict(ANOMALY) is CONTINUE  # the window starts afresh after a trigger
+    assert s.on_verdict(ANOMALY) is UNCONFIRMED  # the window starts afresh after a trigger
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
     assert s.triggers == {"anomaly": 2} and s.unconfirmed_ticks == 3
     with pytest.raises(ValueError, match="aci_confirm"):
