@@ -73,7 +73,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from annotation.dual_encoder import DualEncoderConfig, preprocess, train
     from annotation.pipeline import video_sampler
-    from robot_agent.twin.recording import LeRobotDataset
+    from trisystem.dataset.reader import LeRobotDataset
 
     torch.set_num_threads(1)
     config = DualEncoderConfig(epochs=args.epochs, seed=args.seed)
@@ -101,7 +101,8 @@ def _annotate(args: argparse.Namespace) -> int:
     from annotation.kinematics import ee_paths, grippers
     from annotation.pipeline import annotate_states, video_sampler
     from annotation.plot import plot_episode
-    from robot_agent.twin.recording import LeRobotDataset, write_subtask_labels
+    from trisystem.dataset.reader import LeRobotDataset
+    from trisystem.dataset.writeback import write_subtask_labels
 
     ds = LeRobotDataset(args.data)
     backend, config, texts = _backend(args), _config(args), _texts()

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from orchestrator.scheduler import Mode, Scheduler
-from services.critic.backend import Verdict
 from trisystem.progress import bin_to_value
+from trisystem.verdict import Verdict
 from trisystem.vocabulary import load
 
 

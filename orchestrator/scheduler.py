@@ -52,9 +52,9 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Literal
 
-from services.critic.backend import Verdict
 from trisystem.aci_gate import ACI_CONFIRM, ACI_WINDOW, AciGate, GateConfig
 from trisystem.progress import N_STAG, TAU_SUCC
+from trisystem.verdict import Verdict
 from trisystem.vocabulary import Vocabulary
 
 Trigger = Literal["anomaly", "completed", "stagnation"]

@@ -1,25 +1,12 @@
 """One episode on one connected robot: Algorithm 1 (``orchestrator.scheduler``) driven by real RPCs.
 
-The episode, step by step:
-
-1. ``StartEpisode`` to the agent; wait for its ``EPISODE_STARTED`` report and a fresh observation.
-2. ``tri``: query the Brain (reason ``start``) for g_0. ``dual`` / ``single`` skip this (see the scheduler).
-3. Concurrently, until the episode ends:
-   - the **critic loop** (``tri`` only) evaluates the *latest* observation (at most ``critic_hz``) and feeds each
-     verdict to the scheduler. A verdict computed for an older epoch or another subtask is dropped. A trigger
-     bumps the epoch and sends ``Flush{epoch}`` (A <- {}), ``ResetRobot`` on stagnation (waiting for
-     ``RESET_DONE``), then queries the Brain with the memory m. The critic never blocks the control path: the
-     agent executes from its buffer at 20 Hz whatever the critic does.
-   - the **chunk loop** requests a chunk from the Cerebellum when the agent reports fewer than ``low_water``
-     buffered actions (one request in flight at most; ``dual`` queries the Brain before every chunk). A chunk
-     that comes back for an older epoch is discarded (``trisystem_chunks_discarded_total{reason="stale_epoch"}``).
-4. The episode ends when the Brain answers the vocabulary's terminal subtask (``succeeded``), on the time limit
-   (``timeout``), on stop (``stopped``), when the robot disconnects or a request is rejected as invalid (``failed``).
-
-A model server that is down or too slow does not end the episode: the robot holds (epoch bump + ``Flush``, no
-new chunks), the task is ``degraded`` with the reason, and the call is retried with exponential backoff until the
-server answers again (then ``running`` again), the time limit, or stop. Running out of time while degraded ends
-the episode as ``degraded``.
+``StartEpisode`` to the agent, then (``tri``) the Brain's first subtask, then three loops until the episode ends:
+the critic loop feeds each verdict on the latest observation to the scheduler and carries out its decisions
+(flush = epoch bump, reset, Brain query with m); the chunk loop asks the Cerebellum for a chunk when the agent runs
+low (``dual`` asks the Brain first); the link watch ends the episode if the robot goes. Outcomes: ``succeeded``
+(the Brain named the terminal subtask), ``timeout``, ``stopped``, ``failed`` (robot gone, invalid request), and
+``degraded`` (a model server down or slow: the robot holds and the call is retried with backoff). The data flow,
+epochs and clocks are in ``docs/architecture.md``.
 """
 
 from __future__ import annotations
@@ -27,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -39,18 +25,17 @@ from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
 from orchestrator.recorder import RunRecorder
 from orchestrator.scheduler import BrainQuery, Decision, Scheduler
+from orchestrator.tally import EpisodeTally, sim_time
 from orchestrator.tasks import TaskState, TaskStatus
-from services.critic.backend import Verdict
 from trisystem import codec
-from trisystem.v1 import agent_pb2, common_pb2, critic_pb2
+from trisystem.v1 import agent_pb2, common_pb2
+from trisystem.views import CAMERAS
 
-HEAD_CAMERA = "cam_high"
-_VERDICT_KINDS = {critic_pb2.Verdict.PROGRESS: "progress", critic_pb2.Verdict.ANOMALY: "anomaly",
-                  critic_pb2.Verdict.NO_VERDICT: "no_verdict"}
-# Events that go to ``TaskStatus.events`` (the high-rate verdicts and chunks go only to the trace and subscribers).
+HEAD_CAMERA = CAMERAS[0]
 # Reports answered by their own trace records, or too frequent for the trace.
 _QUIET_REPORTS = frozenset({agent_pb2.AgentReport.EPISODE_STARTED, agent_pb2.AgentReport.RESET_DONE,
                             agent_pb2.AgentReport.CONTROL_STATS})
+# Events that go to ``TaskStatus.events`` (the high-rate verdicts and chunks go only to the trace and subscribers).
 _STATUS_EVENTS = frozenset({"episode_start", "episode_end", "brain", "trigger", "flush", "reset", "reset_done",
                             "hold", "resume", "rpc_error", "report", "task"})
 
@@ -86,21 +71,6 @@ class _EpisodeOver(Exception):
         self.reason = reason
 
 
-def _sim_time(obs: common_pb2.Observation | None) -> float | None:
-    """The twin's simulation time of an observation (seconds since the episode start); None off the twin."""
-    return float(obs.privileged.sim_time) if obs is not None and obs.HasField("privileged") else None
-
-
-def verdict_from_proto(msg: critic_pb2.Verdict) -> Verdict:
-    """The Critic's wire verdict as the scheduler's ``Verdict``; ``ValueError`` for an unset kind."""
-    kind = _VERDICT_KINDS.get(msg.kind)
-    if kind is None:
-        raise ValueError(f"verdict kind {msg.kind} is not progress, anomaly or no_verdict")
-    if kind == "progress":
-        if not (math.isfinite(msg.value) and -1.0 <= msg.value <= 0.0):
-            raise ValueError(f"progress value {msg.value} outside [-1, 0]")
-        return Verdict(kind="progress", text=msg.text, value=msg.value, bin=msg.bin)
-    return Verdict(kind=kind, text=msg.text)  # type: ignore[arg-type]
 
 
 class Session:
@@ -129,13 +99,7 @@ class Session:
         self._seq = 0  # number of the last event published: a panel resumes its stream after the events it has
         self._stop_reason: str | None = None
         self._body: asyncio.Task[None] | None = None
-        self.subtasks: list[str] = []
-        self.chunks_sent = 0
-        self.actions_sent = 0
-        self.chunks_discarded: dict[str, int] = {}
-        self.critic_evaluations = 0
-        self.verdicts_dropped = 0
-        self.degraded: list[dict[str, Any]] = []
+        self.tally = EpisodeTally()
 
     # ----------------------------------------------------------------------------------------------- lifecycle
     async def run(self) -> TaskStatus:
@@ -147,10 +111,7 @@ class Session:
         self._set_state("running")
         self._event("episode_start", instruction=self.scheduler.instruction, mode=str(self.scheduler.mode),
                     scenario=self.status.scenario, seed=self.status.seed, wall=self.status.started_at,
-                    scheduler={"tau_succ": self.scheduler.config.tau_succ, "n_stag": self.scheduler.config.n_stag,
-                               "rearm_ticks": self.scheduler.config.rearm_ticks,
-                               "aci_confirm": self.scheduler.config.aci_confirm,
-                               "aci_window": self.scheduler.config.aci_window},
+                    scheduler={k: v for k, v in asdict(self.scheduler.config).items() if not k.endswith("_by_subtask")},
                     session=asdict(self.config))
         if self._stop_reason is not None:  # stopped before it began
             await self._finish("stopped", self._stop_reason)
@@ -206,24 +167,7 @@ class Session:
 
     def summary(self, ended_at: float | None = None) -> dict[str, Any]:
         """The content of ``summary.json`` (``ended_at``: when the episode ended, if it has)."""
-        sim_time = _sim_time(self.link.latest)
-        hz = float(self.link.hello.control_hz) or None
-        return {
-            "task": self.status.id, "robot": self.robot, "instruction": self.status.instruction,
-            "mode": str(self.status.mode), "scenario": self.status.scenario, "seed": self.status.seed,
-            "outcome": self.status.state, "reason": self.status.reason, "twin_success": self.status.twin_success,
-            "subtasks": list(self.subtasks),
-            "brain_calls": dict(self.status.brain_calls), "preemptions": dict(self.status.preemptions),
-            "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
-            "no_verdicts": self.scheduler.no_verdicts,
-            "held_ticks": self.scheduler.held_ticks, "aci_unconfirmed_ticks": self.scheduler.unconfirmed_ticks,
-            "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
-            "chunks_discarded": dict(self.chunks_discarded), "final_epoch": self.epoch,
-            "degraded": list(self.degraded),
-            "started_at": self.status.started_at, "ended_at": ended_at,
-            "duration_s": (ended_at or time.time()) - (self.status.started_at or time.time()),
-            "sim_time_s": sim_time, "steps": round(sim_time * hz) if sim_time is not None and hz else None,
-        }
+        return self.tally.summary(self.status, self.link, self.scheduler, self.epoch, ended_at)
 
     # ----------------------------------------------------------------------------------------------- the episode
     async def _episode(self) -> None:
@@ -311,19 +255,19 @@ class Session:
             self._recovered("critic")
             last_seen = seen
             try:
-                verdict = verdict_from_proto(timed.response.verdict)
+                verdict = codec.verdict_from_proto(timed.response.verdict)
             except ValueError as e:  # a broken answer is reported and ignored, never guessed
                 self._event("rpc_error", service="critic", method="Evaluate", code="BAD_VERDICT", detail=str(e),
                             latency=timed.seconds)
                 continue
-            self.critic_evaluations += 1
+            self.tally.critic_evaluations += 1
             metrics.CRITIC_EVALUATIONS.labels(robot=self.robot).inc()
             stale = epoch != self.epoch or subtask != self.scheduler.subtask or self._planning
             self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
-                        epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=_sim_time(obs), latency=timed.seconds,
+                        epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=sim_time(obs), latency=timed.seconds,
                         dropped=stale)
             if stale:  # computed for a plan that no longer runs (DESIGN §2)
-                self.verdicts_dropped += 1
+                self.tally.verdicts_dropped += 1
                 continue
             if verdict.value is not None:
                 self.status.critic_value = verdict.value
@@ -343,7 +287,7 @@ class Session:
             self.status.preemptions[decision.trigger] = self.status.preemptions.get(decision.trigger, 0) + 1
             metrics.PREEMPTIONS.labels(robot=self.robot, reason=decision.trigger).inc()
             self._event("trigger", trigger=decision.trigger, memory=decision.memory, reset=decision.reset_robot,
-                        subtask=self.scheduler.subtask, epoch=self.epoch, sim_time=_sim_time(self.link.latest))
+                        subtask=self.scheduler.subtask, epoch=self.epoch, sim_time=sim_time(self.link.latest))
             self._bump_epoch(f"preemption: {decision.trigger}")
             if decision.reset_robot:
                 await self._reset_robot()
@@ -388,8 +332,8 @@ class Session:
             self.scheduler.on_brain_answer(answer)
         except ValueError as e:
             raise _EpisodeOver("failed", str(e)) from e
-        if not self.subtasks or self.subtasks[-1] != answer:
-            self.subtasks.append(answer)
+        if not self.tally.subtasks or self.tally.subtasks[-1] != answer:
+            self.tally.subtasks.append(answer)
         self.status.current_subtask = answer
         self._notify()
         if self.scheduler.terminal:
@@ -447,15 +391,15 @@ class Session:
                 if n == 0:
                     reason = "invalid"
         if reason is not None:
-            self.chunks_discarded[reason] = self.chunks_discarded.get(reason, 0) + 1
+            self.tally.chunks_discarded[reason] = self.tally.chunks_discarded.get(reason, 0) + 1
             metrics.CHUNKS_DISCARDED.labels(robot=self.robot, reason=reason).inc()
             self._event("chunk", epoch=chunk.epoch, subtask=subtask, seq=seq, latency=latency, executed=False,
                         reason=reason)
             return
         chunk.subtask = subtask
         self.link.send(agent_pb2.AgentDown(chunk=chunk))
-        self.chunks_sent += 1
-        self.actions_sent += n
+        self.tally.chunks_sent += 1
+        self.tally.actions_sent += n
         self._flushed = False
         # Observations captured before the chunk reached the agent still report a low buffer: skip them.
         self._resume_at = self._obs_count + 2
@@ -487,7 +431,7 @@ class Session:
         if service in self._failing:
             return
         self._failing[service] = f"{service}: {reason}"
-        self.degraded.append({"service": service, "reason": reason, "t": self._t()})
+        self.tally.degraded.append({"service": service, "reason": reason, "t": self._t()})
         self._bump_epoch(f"hold: {service} failed")
         self.status.reason = "; ".join(self._failing.values())
         self._event("hold", service=service, reason=reason)

@@ -1,10 +1,15 @@
 """Wire codec: round trips, and every malformed input named in the error."""
 
+import math
+
 import numpy as np
 import pytest
 
-from robot_agent.robot import ObjectPose, PrivilegedTruth, RobotObservation
 from trisystem import codec
+from trisystem.codec import verdict_from_proto, verdict_to_proto
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
+from trisystem.v1 import critic_pb2
+from trisystem.verdict import Verdict
 
 CAMS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
@@ -61,3 +66,20 @@ def test_tensor_byte_count_checked():
     t.data = t.data[:-1]
     with pytest.raises(codec.CodecError, match="bytes for shape"):
         codec.tensor_from_proto(t)
+
+
+def test_verdict_round_trip_and_errors() -> None:
+    v = verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=-0.25, bin=75, text="75"))
+    assert (v.kind, v.value, v.bin, v.text) == ("progress", -0.25, 75, "75")
+    assert verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.ANOMALY, text="<aci>")).kind == "anomaly"
+    assert verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.NO_VERDICT, text="x")).value is None
+    with pytest.raises(ValueError, match="kind"):
+        verdict_from_proto(critic_pb2.Verdict())
+    with pytest.raises(ValueError, match="outside"):
+        verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=0.5))
+    with pytest.raises(ValueError, match="outside"):
+        verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=math.nan))
+    v = Verdict(kind="progress", text="75", value=-0.25, bin=75)
+    assert verdict_from_proto(verdict_to_proto(v, bins=101)) == v
+    with pytest.raises(RuntimeError, match="inconsistent"):
+        verdict_to_proto(Verdict(kind="progress", text="75", value=-0.25, bin=101), bins=101)

@@ -13,8 +13,8 @@ import sys
 
 # command -> (module, one-line help)
 GROUPS: dict[str, tuple[str, str]] = {
-    "up": ("trisystem.launcher", "start the whole stack on loopback (no Docker) and wait for health"),
-    "run": ("trisystem.launcher", "run one episode on the twin and write runs/<id>/"),
+    "up": ("trisystem.run", "start the whole stack on loopback (no Docker) and wait for health"),
+    "run": ("trisystem.run", "run one episode on the twin and write runs/<id>/"),
     "twin": ("robot_agent.twin.cli", "the MuJoCo twin: expert evaluation, data collection, rendering"),
     "serve": ("services.cli", "run one model server: brain, cerebellum or critic"),
     "orchestrator": ("orchestrator.cli", "run the orchestrator service (agent link, scheduling, panel)"),

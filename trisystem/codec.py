@@ -1,4 +1,5 @@
-"""Conversions between numpy / robot dataclasses and the ``trisystem.v1`` messages, with validation.
+"""Conversions between numpy / the ground floor's dataclasses (observation, verdict) and the ``trisystem.v1``
+messages, with validation.
 
 Every decode checks what it is given and raises ``CodecError`` (a ``ValueError``) whose message names the
 problem, so servers can answer INVALID_ARGUMENT with it. No pickle anywhere.
@@ -6,13 +7,16 @@ problem, so servers can answer INVALID_ARGUMENT with it. No pickle anywhere.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 
 import cv2
 import numpy as np
 
-from robot_agent.robot import ObjectPose, PrivilegedTruth, RobotObservation
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 from trisystem.v1 import common_pb2 as pb
+from trisystem.v1 import critic_pb2 as critic_pb
+from trisystem.verdict import Verdict
 
 ALLOWED_DTYPES = ("float32", "float64", "uint8", "int32", "int64")
 
@@ -200,3 +204,32 @@ def frames_by_camera(images: Mapping[str, np.ndarray], cameras: Iterable[str]) -
     if missing:
         raise CodecError(f"observation lacks cameras {missing}")
     return [images[c] for c in cameras]
+
+
+_VERDICT_KINDS = {"progress": critic_pb.Verdict.PROGRESS, "anomaly": critic_pb.Verdict.ANOMALY,
+                  "no_verdict": critic_pb.Verdict.NO_VERDICT}
+_VERDICT_NAMES = {wire: name for name, wire in _VERDICT_KINDS.items()}
+
+
+def verdict_to_proto(v: Verdict, bins: int) -> critic_pb.Verdict:
+    """The wire form of a verdict; ``RuntimeError`` (INTERNAL) for an inconsistent one, a backend bug."""
+    if v.kind not in _VERDICT_KINDS:
+        raise RuntimeError(f"backend returned verdict kind {v.kind!r}")
+    msg = critic_pb.Verdict(kind=_VERDICT_KINDS[v.kind], text=v.text)
+    if v.kind == "progress":
+        if v.value is None or v.bin is None or not 0 <= v.bin < bins or not -1.0 <= v.value <= 0.0:
+            raise RuntimeError(f"backend returned an inconsistent progress verdict {v}")
+        msg.value, msg.bin = v.value, v.bin
+    return msg
+
+
+def verdict_from_proto(msg: critic_pb.Verdict) -> Verdict:
+    """A wire verdict as a ``Verdict``; ``CodecError`` for an unset kind or a progress value outside [-1, 0]."""
+    kind = _VERDICT_NAMES.get(msg.kind)
+    if kind is None:
+        raise CodecError(f"verdict kind {msg.kind} is not progress, anomaly or no_verdict")
+    if kind == "progress":
+        if not (math.isfinite(msg.value) and -1.0 <= msg.value <= 0.0):
+            raise CodecError(f"progress value {msg.value} outside [-1, 0]")
+        return Verdict(kind="progress", text=msg.text, value=msg.value, bin=msg.bin)
+    return Verdict(kind=kind, text=msg.text)

@@ -1,4 +1,5 @@
-"""The subtask vocabulary of a task, loaded from its one YAML file under ``trisystem/tasks``."""
+"""What a task is, as data from its one YAML file under ``trisystem/tasks``: the instruction, the subtask
+vocabulary in both phrasings, the memory templates and the scenarios an episode can start from."""
 
 from __future__ import annotations
 
@@ -25,6 +26,14 @@ class Subtask:
 
 
 @dataclass(frozen=True)
+class Scenario:
+    """One starting layout of a task: its name (what an API takes) and what it shows."""
+
+    name: str
+    text: str
+
+
+@dataclass(frozen=True)
 class Vocabulary:
     """Every string a task's Brain may emit, its Critic may be asked about, and the memory templates."""
 
@@ -36,6 +45,12 @@ class Vocabulary:
     memory_stagnation: str
     subtasks: tuple[Subtask, ...]
     arm_explicit: tuple[Subtask, ...]
+    scenario_list: tuple[Scenario, ...] = ()
+
+    @property
+    def scenarios(self) -> tuple[str, ...]:
+        """The scenario names, in the task file's order."""
+        return tuple(s.name for s in self.scenario_list)
 
     @property
     def all_texts(self) -> tuple[str, ...]:
@@ -83,4 +98,5 @@ def load(task: str = "arrange_tableware") -> Vocabulary:
         memory_stagnation=raw["memory"]["stagnation"],
         subtasks=tuple(Subtask(**s) for s in raw["subtasks"]),
         arm_explicit=tuple(explicit),
+        scenario_list=tuple(Scenario(**s) for s in raw.get("scenarios", [])),
     )

@@ -28,7 +28,7 @@ from orchestrator.api.schemas import (
     finite,
 )
 from orchestrator.tasks import Mode, RobotBusy, UnknownRobot, UnknownTask
-from robot_agent.twin.task import SCENARIOS
+from trisystem import vocabulary
 from trisystem.progress import TAU_SUCC
 
 if TYPE_CHECKING:
@@ -92,7 +92,7 @@ def router(orch: Orchestrator, token: str | None = None) -> APIRouter:
     @api.get("/api/options", tags=["panel"], operation_id="options")
     async def options() -> Options:
         """The modes and scenarios a task can use, the default instruction and the default completion threshold."""
-        return Options(modes=list(Mode), scenarios=list(SCENARIOS), instruction=default_instruction(),
+        return Options(modes=list(Mode), scenarios=list(vocabulary.load().scenarios), instruction=default_instruction(),
                        tau_succ=TAU_SUCC)
 
     @api.post("/api/tasks", status_code=status.HTTP_201_CREATED, tags=["tasks"], operation_id="start_task",

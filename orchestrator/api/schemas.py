@@ -1,7 +1,7 @@
 """Pydantic schemas of the control panel's REST API (they are what the published OpenAPI document shows).
 
-Enumerations come from their owners: modes from the scheduler, scenarios from the twin, the default instruction from
-the task vocabulary, so a bad value gets a 422 that lists the valid ones.
+Enumerations come from their owners: modes from the scheduler, scenarios and the default instruction from the task
+file (``trisystem.vocabulary``), so a bad value gets a 422 that lists the valid ones.
 """
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from typing import Annotated, Any
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, WithJsonSchema
 
 from orchestrator.tasks import Mode, RobotInfo, TaskRequest, TaskState, TaskStatus
-from robot_agent.twin.task import SCENARIOS
 from trisystem import vocabulary
+
+SCENARIOS = vocabulary.load().scenarios
 
 
 def _known_scenario(name: str) -> str:

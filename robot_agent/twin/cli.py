@@ -179,7 +179,8 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
 
     from robot_agent.twin.env import TablewareEnv, TwinConfig
     from robot_agent.twin.episode import FaultConfig, run_expert_episode
-    from robot_agent.twin.recording import DatasetConfig, DatasetWriter
+    from trisystem.dataset.columns import DatasetConfig
+    from trisystem.dataset.writer import DatasetWriter
 
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None

@@ -17,10 +17,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from robot_agent.robot import ObjectPose, PrivilegedTruth, RobotObservation, RobotSpec  # noqa: E402
+from robot_agent.robot import RobotSpec  # noqa: E402
 from robot_agent.twin import scene, task  # noqa: E402
 from robot_agent.twin.scenarios import Layout, LayoutOptions, Push, generate  # noqa: E402
 from robot_agent.twin.tableware import OBJECTS, height  # noqa: E402
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 
 SETTLE_S = 0.3
 

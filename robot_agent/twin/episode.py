@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot_agent.robot import PrivilegedTruth
 from robot_agent.twin import task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
 from robot_agent.twin.tableware import CUPS
 from trisystem import vocabulary
+from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
 
 COMPLETE = 0.96  # the oracle Critic's completion level (V > tau_succ)

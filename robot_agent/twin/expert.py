@@ -20,10 +20,10 @@ import mink
 import mujoco
 import numpy as np
 
-from robot_agent.robot import PrivilegedTruth
-from robot_agent.twin import kinematics, scene, task
+from robot_agent.twin import kinematics, rotations, scene, task
 from robot_agent.twin.geometry import REACH_MAX, REACH_MIN, base_xy
 from robot_agent.twin.tableware import CUPS, PLATE, SHAPES, Shell
+from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Subtask, Vocabulary
 
 OPEN = 1.0
@@ -71,40 +71,6 @@ class Plan:
     actions: np.ndarray
     phases: tuple[str, ...]
     arm: str
-
-
-def _top_down(yaw: float) -> np.ndarray:
-    """Gripper pointing down, its closing (y) axis horizontal at heading ``yaw``."""
-    x = np.array([0.0, 0.0, -1.0])
-    y = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    return np.column_stack([x, y, np.cross(x, y)])
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(q, axis / (np.linalg.norm(axis) + 1e-12), angle)
-    r = np.zeros(9)
-    mujoco.mju_quat2Mat(r, q)
-    return r.reshape(3, 3)
-
-
-def _rot_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation taking unit vector ``a`` to ``b``."""
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(np.dot(a, b))
-    if s < 1e-9:
-        return np.eye(3)
-    return _axis_angle(axis, math.atan2(s, c))
-
-
-def _angle_between(ra: np.ndarray, rb: np.ndarray) -> float:
-    return float(math.acos(np.clip((np.trace(ra.T @ rb) - 1) / 2, -1.0, 1.0)))
-
-
-def _quat(r: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, r.reshape(9))
-    return q
 
 
 def _obj(truth: PrivilegedTruth, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +155,7 @@ class ExpertPlanner:
             target = pos + rot @ np.array([0, 0, shape.height - 0.022])
             if miss:
                 target = target - MISS_CUP * np.array([math.cos(heading), math.sin(heading), 0.0])
-            return target, _top_down(heading + math.pi / 2)
+            return target, rotations.top_down(heading + math.pi / 2)
         lip_r = shape.top_radius - shape.wall / 2
         tip_z = shape.height - shape.lip + 0.002
         candidates = []
@@ -213,7 +179,7 @@ class ExpertPlanner:
         if miss:
             out = np.array([p[0] - pos[0], p[1] - pos[1], 0.0])
             target = target + MISS_BOWL * out / np.linalg.norm(out)
-        return target, _top_down(heading + math.pi / 2)
+        return target, rotations.top_down(heading + math.pi / 2)
 
     def _held(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame) -> bool:
         """The object is between the fingers of a (partly) closed gripper."""
@@ -303,7 +269,7 @@ class ExpertPlanner:
         pre = gp + np.array([0, 0, 0.09])
         cur, cur_r = g.position, g.rotation
         near_column = np.linalg.norm(cur[:2] - gp[:2]) < 0.012 and gp[2] - 0.005 <= cur[2] <= pre[2] + 0.01
-        if near_column and _angle_between(cur_r, gr) < 0.15:
+        if near_column and rotations.angle_between(cur_r, gr) < 0.15:
             wps.append(self._move(cur, cur_r, gp, gr, OPEN, "approach", slow=True))
             return wps
         if g.gripper < 0.95:
@@ -348,7 +314,7 @@ class ExpertPlanner:
             heading = math.atan2(centre[1] - b[1], centre[0] - b[0]) + math.pi / 2
             if math.cos(yaw - heading) < 0:
                 yaw += math.pi
-            gr = _top_down(yaw)
+            gr = rotations.top_down(yaw)
             gz = max(centre[2], 0.0) + 0.008
             gp = np.array([centre[0], centre[1], max(gz, 0.006 + FINGERTIP_BELOW_SITE)])
             wps += self._approach(g, gp, gr)
@@ -360,7 +326,7 @@ class ExpertPlanner:
             cur, cur_r = g.position, g.rotation
             site_along = float(np.dot(g.position - pos, up))
         # lift high enough that the turned cup clears the table, then turn it upright about the closing axis
-        turn = _rot_between(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
+        turn = rotations.rot_between(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
         final_r = turn @ cur_r
         safe_z = max(cur[2], site_along + 0.05)
         if cur[2] < safe_z - 0.005:
@@ -379,7 +345,7 @@ class ExpertPlanner:
               slow: bool = False) -> Waypoint:
         cfg = self.config
         dist = float(np.linalg.norm(p1 - p0))
-        ang = _angle_between(r0, r1)
+        ang = rotations.angle_between(r0, r1)
         t = max(dist / (cfg.slow_speed if slow else cfg.speed), ang / cfg.turn_speed, 0.15)
         return Waypoint(np.asarray(p1, dtype=float), np.asarray(r1, dtype=float), grip,
                         max(1, int(math.ceil(t * scene.CONTROL_HZ))), phase)
@@ -388,7 +354,7 @@ class ExpertPlanner:
         cfg = self.configuration
         cfg.update(q)
         ft = self.frame_tasks[arm]
-        ft.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(_quat(rot)), pos))
+        ft.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(rotations.quat(rot)), pos))
         self.posture.set_target(q)
         keep = np.ones(self.model.nv, dtype=bool)
         keep[self.idx.arm_dof[arm]] = False
@@ -458,12 +424,12 @@ class ExpertPlanner:
         if wps and wps[0].gripper == CLOSED and g_prev < HELD_MAX_OPENING:
             g_prev = CLOSED  # keep squeezing what is held: easing off even briefly lets a bowl lip slip
         for wp in wps:
-            r0, r1 = _quat(rot), _quat(wp.rotation)
+            r0, r1 = rotations.quat(rot), rotations.quat(wp.rotation)
             for i in range(wp.steps):
                 s = (i + 1) / wp.steps
                 s = s * s * (3 - 2 * s)  # smoothstep: no jerk at waypoints
                 p = pos + s * (wp.position - pos)
-                rq = _slerp(r0, r1, s)
+                rq = rotations.slerp(r0, r1, s)
                 q = self._ik_step(arm, q, p, rq)
                 q = self._idle_arm_step(q, other, holding[other])
                 grips[arm] = g_prev + s * (wp.gripper - g_prev)
@@ -497,20 +463,3 @@ class ExpertPlanner:
             holding[arm] = False  # the subtask is done with this arm: let go
         acts = self._go_home_from(q, grips, holding, horizon)
         return Plan(np.asarray(acts, dtype=np.float32), (phase,) * horizon, arm or "")
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """Rotation matrix interpolated between quaternions ``q0`` and ``q1``."""
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-    else:
-        th = math.acos(d)
-        q = (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
-    q /= np.linalg.norm(q)
-    r = np.zeros(9)
-    mujoco.mju_quat2Mat(r, q)
-    return r.reshape(3, 3)
-

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 FAULT_KINDS = ("missed_grasp", "drop", "hesitation", "jitter")
-# "knocked_over": a cup the robot itself tipped over (not injected; labelled when it happens)
-ANOMALY_KINDS = ("missed_grasp", "drop", "push", "knocked_over")
+# Which recorded kinds are accidents is the dataset's (trisystem.dataset.columns.ACCIDENT_FAULTS); "knocked_over" is a
+# cup the robot itself tipped over (not injected; labelled when it happens).
 NO_FAULT = ""
 
 

@@ -8,8 +8,9 @@ import threading
 import mujoco
 import numpy as np
 
-from robot_agent.robot import Robot, RobotObservation
+from robot_agent.robot import Robot
 from robot_agent.twin.env import TablewareEnv, TwinConfig, validate_action
+from trisystem.observation import RobotObservation
 
 HOME_SPEED_FRACTION = 0.25  # reset_to_home moves at this fraction of the spec's max joint speed
 HOME_TOLERANCE = 1e-3

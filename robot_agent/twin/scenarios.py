@@ -15,8 +15,9 @@ import numpy as np
 
 from robot_agent.twin import geometry
 from robot_agent.twin.tableware import CUPS, OBJECTS, footprint_radius
+from trisystem import vocabulary
 
-SCENARIOS = ("ordered", "scattered", "left_cup", "fallen")
+SCENARIOS = vocabulary.load().scenarios  # the task file's order: each layout is seeded from its index
 
 X_RANGE = (-0.42, 0.42)
 Y_RANGE = (0.24, 0.40)

@@ -12,7 +12,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from robot_agent.robot import PrivilegedTruth
 from robot_agent.twin import geometry, kinematics
 from robot_agent.twin.scenarios import SCENARIOS
 from robot_agent.twin.tableware import (
@@ -27,6 +26,7 @@ from robot_agent.twin.tableware import (
     nest_offset,
 )
 from robot_agent.twin.tableware import height as shape_height
+from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Subtask, Vocabulary
 
 __all__ = ["SCENARIOS", "FALLEN_TILT", "UPRIGHT_TILT", "annotate", "fallen_objects", "next_subtask",

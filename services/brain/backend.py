@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import abc
 
-from robot_agent.robot import RobotObservation
 from services.common.backend import Backend
+from trisystem.observation import RobotObservation
 
 # name -> "module:Class"; a backend's module is imported only when chosen.
 BACKENDS: dict[str, str] = {

@@ -6,34 +6,37 @@ Options: ``arm_explicit`` (true: the Table-2 phrasing "... with the left arm"), 
 
 from __future__ import annotations
 
-from robot_agent.robot import RobotObservation
+from dataclasses import dataclass
+
 from robot_agent.twin.task import next_subtask
 from services.brain.backend import BrainBackend
-from services.common.backend import Card
-from services.common.options import get_bool
+from services.common.backend import BackendOptions, Card
 from services.common.twin import TwinBackend, require_privileged
+from trisystem.observation import RobotObservation
+
+
+@dataclass(frozen=True)
+class OracleBrainOptions(BackendOptions):
+    arm_explicit: bool = False  # the Table-2 phrasing: "... with the left arm"
 
 
 class OracleBrain(TwinBackend, BrainBackend):
     """g_t from privileged truth; reads_privileged is set on its card."""
 
     name = "oracle"
-    known_options = ("arm_explicit", "task")
-
-    def __init__(self, options: dict[str, str] | None = None) -> None:
-        super().__init__(options)
-        self.arm_explicit = get_bool(self.options, "arm_explicit", False)
+    Options = OracleBrainOptions
+    options: OracleBrainOptions
 
     def warmup(self) -> None:
         self.plan(self.warmup_obs, self.vocab.instruction, "")
 
     def card(self) -> Card:
         return Card(backend=self.name, cameras=(), reads_privileged=True, task=self.vocab.task,
-                    extra={"arm_explicit": str(self.arm_explicit).lower()})
+                    extra={"arm_explicit": str(self.options.arm_explicit).lower()})
 
     def plan(self, obs: RobotObservation, instruction: str, memory: str) -> str:
         truth = require_privileged(obs, "oracle Brain")
         if instruction != self.vocab.instruction:
             raise ValueError(f"the oracle Brain serves {self.vocab.task} only: instruction {instruction!r} is not "
                              f"{self.vocab.instruction!r}")
-        return next_subtask(truth, memory, self.vocab, arm_explicit=self.arm_explicit)
+        return next_subtask(truth, memory, self.vocab, arm_explicit=self.options.arm_explicit)

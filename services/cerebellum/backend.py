@@ -6,8 +6,8 @@ import abc
 
 import numpy as np
 
-from robot_agent.robot import RobotObservation
 from services.common.backend import Backend
+from trisystem.observation import RobotObservation
 
 BACKENDS: dict[str, str] = {
     "scripted": "services.cerebellum.scripted:ScriptedCerebellum",

@@ -8,29 +8,39 @@ upper bound for the learned Cerebellum, never presented as one. Options: ``horiz
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
+
 import numpy as np
 
-from robot_agent.robot import RobotObservation
 from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.scene import CONTROL_HZ
 from robot_agent.twin.task import next_subtask
 from services.cerebellum.backend import DEFAULT_HORIZON, MAX_HORIZON, CerebellumBackend
-from services.common.backend import Card
-from services.common.options import get_int
+from services.common.backend import BackendOptions, Card
 from services.common.twin import TwinBackend, require_privileged
+from trisystem.observation import RobotObservation
+
+
+@dataclass(frozen=True)
+class ScriptedOptions(BackendOptions):
+    horizon: int = DEFAULT_HORIZON  # H, the chunk length when a request asks for none
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.horizon <= MAX_HORIZON:
+            raise ValueError(f"option horizon={self.horizon}: must be in 1..{MAX_HORIZON}")
 
 
 class ScriptedCerebellum(TwinBackend, CerebellumBackend):
     """A_t from the expert planner on privileged truth; reads_privileged is set on its card."""
 
     name = "scripted"
-    known_options = ("horizon", "task")
+    Options = ScriptedOptions
+    options: ScriptedOptions
 
-    def __init__(self, options: dict[str, str] | None = None) -> None:
+    def __init__(self, options: Mapping[str, str] | None = None) -> None:
         super().__init__(options)
-        self.horizon = get_int(self.options, "horizon", DEFAULT_HORIZON, minimum=1)
-        if self.horizon > MAX_HORIZON:
-            raise ValueError(f"option horizon={self.horizon}: at most {MAX_HORIZON}")
+        self.horizon = self.options.horizon
         self._planner: ExpertPlanner | None = None
 
     def load(self) -> None:

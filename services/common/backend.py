@@ -1,16 +1,26 @@
-"""What every model backend shares: a name, a config, load + warm-up, and a model card."""
+"""What every model backend shares: a name, typed options, load + warm-up, and a model card.
+
+A backend's options arrive as strings (``--option key=value``, compose environment). Each backend declares them as
+a dataclass (``Backend.Options``, a ``BackendOptions`` subclass with typed, defaulted fields); ``parse_options``
+is the one place that checks the names and converts the values, so a misspelled option or a bad value is an
+error that names it, never silently ignored.
+"""
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 import importlib
+import types
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 
 @dataclass(frozen=True)
 class Card:
-    """The model card a server returns from ``Describe`` (DESIGN.md §4)."""
+    """The model card a server returns from ``Describe``."""
 
     backend: str
     checkpoint_sha256: str = ""
@@ -26,13 +36,57 @@ class Card:
     extra: dict[str, str] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class BackendOptions:
+    """Options every backend takes; a backend subclasses this with its own fields (str, int, float, bool, a
+    ``X | None`` of those), each with a default, and checks their ranges in ``__post_init__``."""
+
+    task: str = "arrange_tableware"  # the task vocabulary (trisystem/tasks/<task>.yaml)
+
+
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+
+
+def _convert(key: str, raw: str, kind: Any) -> Any:
+    if isinstance(kind, types.UnionType) or typing.get_origin(kind) is typing.Union:
+        inner = [a for a in typing.get_args(kind) if a is not type(None)]
+        if raw.strip().lower() in ("", "none"):
+            return None
+        kind = inner[0]
+    if kind is bool:
+        value = raw.strip().lower()
+        if value in _TRUE:
+            return True
+        if value in _FALSE:
+            return False
+        raise ValueError(f"option {key}={raw!r}: expected true or false")
+    if kind in (int, float):
+        try:
+            return kind(raw)
+        except ValueError:
+            raise ValueError(f"option {key}={raw!r}: expected {'an integer' if kind is int else 'a number'}") from None
+    return raw
+
+
+def parse_options(cls: type[BackendOptions], raw: Mapping[str, str], backend: str) -> BackendOptions:
+    """``cls`` from string options; ``ValueError`` naming an option ``backend`` does not take or a bad value."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        raise ValueError(f"backend {backend!r} has no option(s) {unknown}; it takes {sorted(known)}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _convert(k, v, hints[k]) for k, v in raw.items()})
+
+
 class Backend(abc.ABC):
-    """A model behind one of the three servers. ``options`` come from the server's config (strings)."""
+    """A model behind one of the three servers, configured by its typed ``Options``."""
 
     name: str = ""
+    Options: ClassVar[type[BackendOptions]] = BackendOptions
 
-    def __init__(self, options: dict[str, str] | None = None) -> None:
-        self.options = dict(options or {})
+    def __init__(self, options: Mapping[str, str] | None = None) -> None:
+        self.options = parse_options(self.Options, options or {}, self.name)
 
     @abc.abstractmethod
     def load(self) -> None:
@@ -47,7 +101,7 @@ class Backend(abc.ABC):
         """Describe what is served."""
 
 
-def load_backend(registry: dict[str, str], name: str, options: dict[str, str] | None = None) -> Any:
+def load_backend(registry: dict[str, str], name: str, options: Mapping[str, str] | None = None) -> Any:
     """Instantiate backend ``name`` from a ``{name: "module:Class"}`` registry, importing only that module.
 
     ``name`` may also be a ``"module:Class"`` path itself, so a backend outside the registry plugs in unchanged.

@@ -6,9 +6,9 @@ answers it with INVALID_ARGUMENT. Decoding itself is ``trisystem.codec``'s job.
 
 from __future__ import annotations
 
-from robot_agent.robot import RobotObservation
 from services.common.backend import Card
 from trisystem.codec import frames_by_camera, observation_from_proto
+from trisystem.observation import RobotObservation
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary

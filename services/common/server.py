@@ -28,12 +28,12 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 import trisystem
-from robot_agent.robot import RobotObservation
 from services.common.backend import Backend, Card, load_backend
 from services.common.executor import WorkerThread
 from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
 from trisystem import defaults, vocabulary
+from trisystem.observation import RobotObservation
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary

@@ -1,27 +1,25 @@
 """What the twin's oracle and scripted backends share: access to the privileged truth, and a warm-up input.
 
 Only backends named oracle/scripted (``Card.reads_privileged``) may use this module; learned backends never read
-privileged truth (DESIGN.md §2).
+privileged truth (``docs/architecture.md``, "Privileged truth").
 """
 
 from __future__ import annotations
 
-from robot_agent.robot import PrivilegedTruth, RobotObservation
+from collections.abc import Mapping
+
 from services.common.backend import Backend
-from services.common.options import check_known
 from trisystem import vocabulary
+from trisystem.observation import PrivilegedTruth, RobotObservation
 
 
 class TwinBackend(Backend):
-    """Base of the oracle/scripted backends: checks the options it knows, loads the task vocabulary (option
-    ``task``), and on ``load`` builds a real twin observation that ``warmup`` runs the backend on."""
+    """Base of the oracle/scripted backends: loads the task vocabulary (option ``task``), and on ``load`` builds a
+    real twin observation that ``warmup`` runs the backend on."""
 
-    known_options: tuple[str, ...] = ("task",)
-
-    def __init__(self, options: dict[str, str] | None = None) -> None:
+    def __init__(self, options: Mapping[str, str] | None = None) -> None:
         super().__init__(options)
-        check_known(self.options, self.known_options, self.name)
-        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
+        self.vocab = vocabulary.load(self.options.task)
         self._warmup_obs: RobotObservation | None = None
 
     def load(self) -> None:

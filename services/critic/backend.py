@@ -1,13 +1,12 @@
-"""The Critic's plug-in interface, verdict type and registry."""
+"""The Critic's plug-in interface and registry; the verdict type is ``trisystem.verdict``."""
 
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
-from typing import Literal
 
-from robot_agent.robot import RobotObservation
 from services.common.backend import Backend
+from trisystem.observation import RobotObservation
+from trisystem.verdict import Verdict
 
 BACKENDS: dict[str, str] = {
     "oracle": "services.critic.oracle:OracleCritic",
@@ -16,16 +15,6 @@ BACKENDS: dict[str, str] = {
 
 PROMPT = "Evaluate the progress for task: {subtask}"  # paper §3.3
 
-
-@dataclass(frozen=True)
-class Verdict:
-    """One Critic answer. ``progress``: value in [-1, 0] and its bin; ``anomaly``: the model said <aci>;
-    ``no_verdict``: the text was neither (reported, never guessed)."""
-
-    kind: Literal["progress", "anomaly", "no_verdict"]
-    text: str
-    value: float | None = None
-    bin: int | None = None
 
 
 class CriticBackend(Backend):

@@ -61,10 +61,18 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     import torch
 
-    from services.critic.learned.model import export
+    from services.common.learned.checkpoint import WEIGHTS_FILE
+    from services.common.learned.export import export, update_manifest
+    from services.critic.learned.model import EXPORT_FILES
 
-    sha = export(Path(args.checkpoint), Path(args.out), getattr(torch, args.dtype))
+    sha = export(Path(args.checkpoint), Path(args.out), EXPORT_FILES, getattr(torch, args.dtype))
     print(json.dumps({"out": args.out, "sha256": sha}))
+    if args.manifest:
+        fields = {k: v for k, v in (("what", args.what), ("how_made", args.how_made)) if v}
+        if args.metrics:
+            fields["metrics"] = json.loads(Path(args.metrics).read_text())
+        entry = update_manifest(Path(args.out) / WEIGHTS_FILE, fields, Path(args.manifest))
+        print(f"manifest {args.manifest}: entry {entry['file']} written")
     return 0
 
 
@@ -121,4 +129,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     x.add_argument("--checkpoint", required=True)
     x.add_argument("--out", required=True)
     x.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    x.add_argument("--manifest", default="", help="write the checkpoint's entry (sha256, and the fields below) into "
+                   "this manifest, e.g. models/MANIFEST.json")
+    x.add_argument("--what", default="", help="manifest: what the model is")
+    x.add_argument("--how-made", default="", help="manifest: the commands that made it")
+    x.add_argument("--metrics", default="", help="manifest: a JSON file of its figures")
     x.set_defaults(func=_export)

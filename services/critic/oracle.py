@@ -6,12 +6,13 @@ lies fallen and the subtask being judged is not the recovery subtask. Option: ``
 
 from __future__ import annotations
 
-from robot_agent.robot import RobotObservation
 from robot_agent.twin.task import fallen_objects, subtask_progress
 from services.common.backend import Card
 from services.common.twin import TwinBackend, require_privileged
-from services.critic.backend import CriticBackend, Verdict
+from services.critic.backend import CriticBackend
+from trisystem.observation import RobotObservation
 from trisystem.progress import ANOMALY_TOKEN, BINS, bin_to_value, value_to_bin
+from trisystem.verdict import Verdict
 
 
 class OracleCritic(TwinBackend, CriticBackend):

@@ -6,15 +6,10 @@ import grpc
 
 from services.common.requests import check_subtask
 from services.common.server import ModelClock, ModelServicer, ServiceDefinition
-from services.critic.backend import BACKENDS, CriticBackend, Verdict
+from services.critic.backend import BACKENDS, CriticBackend
 from trisystem import defaults
+from trisystem.codec import verdict_to_proto
 from trisystem.v1 import critic_pb2, critic_pb2_grpc
-
-_KINDS = {
-    "progress": critic_pb2.Verdict.PROGRESS,
-    "anomaly": critic_pb2.Verdict.ANOMALY,
-    "no_verdict": critic_pb2.Verdict.NO_VERDICT,
-}
 
 
 class CriticServicer(ModelServicer, critic_pb2_grpc.CriticServicer):
@@ -34,17 +29,6 @@ class CriticServicer(ModelServicer, critic_pb2_grpc.CriticServicer):
         return critic_pb2.EvaluateResponse(verdict=verdict_to_proto(verdict, self._server.card.bins),
                                            model_seconds=clock.seconds)
 
-
-def verdict_to_proto(v: Verdict, bins: int) -> critic_pb2.Verdict:
-    """The wire form of a verdict; ``RuntimeError`` (INTERNAL) for an inconsistent one, a backend bug."""
-    if v.kind not in _KINDS:
-        raise RuntimeError(f"backend returned verdict kind {v.kind!r}")
-    msg = critic_pb2.Verdict(kind=_KINDS[v.kind], text=v.text)
-    if v.kind == "progress":
-        if v.value is None or v.bin is None or not 0 <= v.bin < bins or not -1.0 <= v.value <= 0.0:
-            raise RuntimeError(f"backend returned an inconsistent progress verdict {v}")
-        msg.value, msg.bin = v.value, v.bin
-    return msg
 
 
 SERVICE = ServiceDefinition(

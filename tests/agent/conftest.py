@@ -11,7 +11,8 @@ import grpc
 import numpy as np
 import pytest
 
-from robot_agent.robot import Robot, RobotObservation, RobotSpec
+from robot_agent.robot import Robot, RobotSpec
+from trisystem.observation import RobotObservation
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 N = 14

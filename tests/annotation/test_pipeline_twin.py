@@ -9,8 +9,8 @@ from annotation.dual_encoder import DualEncoderRetrieval
 from annotation.evaluate import score_episode
 from annotation.pipeline import annotate_states, video_sampler
 from robot_agent.twin.cli import collect
-from robot_agent.twin.recording import LeRobotDataset
 from trisystem import vocabulary
+from trisystem.dataset.reader import LeRobotDataset
 
 pytestmark = pytest.mark.slow
 

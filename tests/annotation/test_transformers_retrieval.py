@@ -6,8 +6,10 @@ import torch
 from transformers import CLIPImageProcessor, Florence2ForConditionalGeneration, Florence2Processor
 
 from annotation.retrieval import TransformersRetrieval
-from services.critic.learned.model import florence2_config, get_recipe, num_image_tokens
-from services.critic.learned.tokenizer import IMAGE_TOKEN, build_tokenizer
+from services.common.learned.florence2 import florence2_config, num_image_tokens
+from services.common.learned.tokenizer import IMAGE_TOKEN
+from services.critic.learned.model import get_recipe
+from services.critic.learned.tokenizer import build_tokenizer
 from trisystem import vocabulary
 from trisystem.views import CAMERAS, tile_views
 

@@ -33,7 +33,8 @@ ACCIDENT_AT, ACCIDENT_END = 12, 18  # an anomalous first attempt at subtask 1: a
 def write_synthetic(root: Path, episodes: int = 4, anomalous: tuple[int, ...] = (1,)) -> Path:
     """Record ``episodes`` synthetic episodes the way the twin labels them: in those listed in ``anomalous`` the first
     attempt at subtask 1 ends in an accident (every frame of that attempt flagged), then a clean retry follows."""
-    from robot_agent.twin.recording import DatasetConfig, DatasetWriter
+    from trisystem.dataset.columns import DatasetConfig
+    from trisystem.dataset.writer import DatasetWriter
 
     vocab = vocabulary.load()
     with DatasetWriter(root, DatasetConfig(image_size=SIZE)) as w:

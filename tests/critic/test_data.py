@@ -4,10 +4,11 @@ import numpy as np
 
 from services.critic.learned import data as D
 from tests.critic.conftest import ACCIDENT_AT, ACCIDENT_END
+from trisystem.dataset.reader import open_dataset
 
 
 def test_labels_of_a_recorded_dataset(synthetic_dataset):
-    ds = D.open_dataset(synthetic_dataset)
+    ds = open_dataset(synthetic_dataset)
     segs = D.episode_segments(ds)
     assert [len(s) for s in segs.values()] == [3, 4, 3, 3]
     bad = segs[1][1]

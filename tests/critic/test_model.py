@@ -67,7 +67,7 @@ def test_base_recipe_builds_from_config_and_trains_one_step():
     assert cfg.text_config.d_model == 768 and cfg.text_config.encoder_layers == 6
     assert recipe.train.lr == 1e-6 and recipe.train.epochs == 50 and recipe.train.batch_size == 64
     assert recipe.train.freeze_vision and recipe.train.warmup_frac == 0.0 and recipe.train.schedule == "linear"
-    params = M.trainable_parameters(critic)
+    params = critic.trainable_parameters()
     assert not any(p.requires_grad for p in critic.model.model.vision_tower.parameters())
     assert any(p is critic.model.model.multi_modal_projector.image_projection.weight for p in params)
     opt = torch.optim.AdamW(params, lr=recipe.train.lr)

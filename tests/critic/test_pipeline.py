@@ -5,11 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from robot_agent.robot import RobotObservation
 from services.common.backend import load_backend
-from services.critic.backend import BACKENDS, Verdict
+from services.critic.backend import BACKENDS
 from tests.critic.conftest import synthetic_frames
 from trisystem import cli, vocabulary
+from trisystem.observation import RobotObservation
+from trisystem.verdict import Verdict
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,8 @@ from typing import Any
 
 import pytest
 
-from trisystem.launcher import Stack, StackConfig, free_ports, http_json, robot_connected, start_task, wait_task
+from trisystem.launcher import Stack, StackConfig, free_ports, http_json, robot_connected
+from trisystem.run import start_task, wait_task
 
 ROBOT_ID = "itest-0"
 

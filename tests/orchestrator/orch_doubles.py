@@ -26,15 +26,16 @@ import grpc
 import grpc.aio
 import numpy as np
 
-from robot_agent.robot import RobotObservation
 from services.brain.backend import BrainBackend
 from services.cerebellum.backend import CerebellumBackend
-from services.common.backend import Card
-from services.critic.backend import CriticBackend, Verdict
+from services.common.backend import BackendOptions, Card
+from services.critic.backend import CriticBackend
 from trisystem import vocabulary
 from trisystem.codec import image_to_proto, tensor_to_proto
+from trisystem.observation import RobotObservation
 from trisystem.progress import BINS, bin_to_value, value_to_bin
 from trisystem.v1 import agent_pb2, agent_pb2_grpc, common_pb2
+from trisystem.verdict import Verdict
 
 VOCAB = vocabulary.load()
 SUBTASKS = [s.text for s in VOCAB.subtasks]  # large bowl, small bowl, cup, right the fallen cup
@@ -112,16 +113,24 @@ class WorldCritic(CriticBackend):
         return Verdict(kind="progress", text=str(b), value=bin_to_value(b), bin=b)
 
 
+@dataclass(frozen=True)
+class ZeroOptions(BackendOptions):
+    delay: float = 0.0
+    first_delay: float | None = None  # None: as delay
+    horizon: int = 8
+
+
 class ZeroCerebellum(CerebellumBackend):
     """Chunks of zeros; ``delay`` seconds per call, ``first_delay`` for the first call only."""
 
     name = "zero-cerebellum"
+    Options = ZeroOptions
 
     def __init__(self, options: dict[str, str] | None = None) -> None:
         super().__init__(options)
-        self.delay = float(self.options.get("delay", "0"))
-        self.first_delay = float(self.options.get("first_delay", self.delay))
-        self.horizon = int(self.options.get("horizon", "8"))
+        self.delay = self.options.delay
+        self.first_delay = self.delay if self.options.first_delay is None else self.options.first_delay
+        self.horizon = self.options.horizon
         self.calls = 0
         self.subtasks: list[str] = []
 

@@ -1,4 +1,4 @@
-"""Small parts of the orchestrator: the wire verdict, the event hub, the run recorder, the agent link."""
+"""Small parts of the orchestrator: the event hub, the run recorder, the agent link."""
 
 from __future__ import annotations
 
@@ -13,21 +13,7 @@ import pytest
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
 from orchestrator.recorder import RunRecorder
-from orchestrator.session import verdict_from_proto
-from trisystem.v1 import agent_pb2, common_pb2, critic_pb2
-
-
-def test_verdict_from_proto() -> None:
-    v = verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=-0.25, bin=75, text="75"))
-    assert (v.kind, v.value, v.bin, v.text) == ("progress", -0.25, 75, "75")
-    assert verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.ANOMALY, text="<aci>")).kind == "anomaly"
-    assert verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.NO_VERDICT, text="x")).value is None
-    with pytest.raises(ValueError, match="kind"):
-        verdict_from_proto(critic_pb2.Verdict())
-    with pytest.raises(ValueError, match="outside"):
-        verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=0.5))
-    with pytest.raises(ValueError, match="outside"):
-        verdict_from_proto(critic_pb2.Verdict(kind=critic_pb2.Verdict.PROGRESS, value=math.nan))
+from trisystem.v1 import agent_pb2, common_pb2
 
 
 def test_event_hub_filters_and_drops_oldest_for_slow_subscribers() -> None:

@@ -7,9 +7,9 @@ import math
 import pytest
 
 from orchestrator.scheduler import CONTINUE, HELD, UNCONFIRMED, BrainQuery, Mode, Scheduler, SchedulerConfig
-from services.critic.backend import Verdict
 from trisystem import vocabulary
 from trisystem.progress import N_STAG, TAU_SUCC, value_to_bin
+from trisystem.verdict import Verdict
 
 VOCAB = vocabulary.load()
 G0 = VOCAB.subtasks[0].text

@@ -7,21 +7,29 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 
 import grpc
 import numpy as np
 
-from robot_agent.robot import RobotObservation
 from services.brain.backend import BrainBackend
 from services.cerebellum.backend import DEFAULT_HORIZON, CerebellumBackend
-from services.common.backend import Card
+from services.common.backend import BackendOptions, Card
 from services.common.testing import RunningServer
-from services.critic.backend import CriticBackend, Verdict
+from services.critic.backend import CriticBackend
 from trisystem import vocabulary
 from trisystem.codec import image_to_proto, observation_to_proto, tensor_to_proto
+from trisystem.observation import RobotObservation
 from trisystem.progress import BINS, bin_to_value
 from trisystem.v1 import common_pb2
+from trisystem.verdict import Verdict
 from trisystem.views import CAMERAS
+
+
+@dataclass(frozen=True)
+class FirstSubtaskOptions(BackendOptions):
+    delay: float = 0.0
+    gated: bool = False
 
 
 class FirstSubtaskBrain(BrainBackend):
@@ -30,11 +38,13 @@ class FirstSubtaskBrain(BrainBackend):
 
     name = "first-subtask"
 
+    Options = FirstSubtaskOptions
+
     def __init__(self, options: dict[str, str] | None = None) -> None:
         super().__init__(options)
-        self.delay = float(self.options.get("delay", "0"))
+        self.delay = self.options.delay
         self.gate = threading.Event()
-        if self.options.get("gated", "false") != "true":
+        if not self.options.gated:
             self.gate.set()
 
     def load(self) -> None:

@@ -300,3 +300,16 @@ def test_jpeg_frames_are_accepted(critic: RunningServer) -> None:
         img.CopyFrom(image_to_proto(img.camera, frame, jpeg_quality=90))
     req = critic_pb2.EvaluateRequest(observation=obs, subtask=VOCAB.subtasks[0].text)
     assert critic_pb2_grpc.CriticStub(channel(critic)).Evaluate(req, timeout=2).verdict.bin == 50
+
+
+def test_every_backend_checks_its_option_names_in_one_place() -> None:
+    """A misspelled option of the learned Critic is an error that names it and lists the valid ones."""
+    from services.common.backend import load_backend
+    from services.critic.backend import BACKENDS
+
+    with pytest.raises(ValueError, match=r"no option\(s\) \['treads'\]; it takes .*'threads'"):
+        load_backend(BACKENDS, "florence2", {"treads": "2"})
+    with pytest.raises(ValueError, match="constrained='maybe': expected true or false"):
+        load_backend(BACKENDS, "florence2", {"constrained": "maybe"})
+    critic = load_backend(BACKENDS, "florence2", {"aci_threshold": "0.7", "threads": "2"})
+    assert (critic.options.aci_threshold, critic.options.threads, critic.options.constrained) == (0.7, 2, True)

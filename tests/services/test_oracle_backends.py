@@ -13,10 +13,10 @@ import mujoco  # noqa: E402
 import pytest  # noqa: E402
 from service_doubles import channel, wire  # noqa: E402
 
-from robot_agent.robot import RobotObservation  # noqa: E402
 from robot_agent.twin.env import TablewareEnv  # noqa: E402
 from services.common.testing import RunningServer, serve_in_thread  # noqa: E402
 from trisystem import vocabulary  # noqa: E402
+from trisystem.observation import RobotObservation  # noqa: E402
 from trisystem.progress import ANOMALY_TOKEN, TAU_SUCC  # noqa: E402
 from trisystem.v1 import brain_pb2, brain_pb2_grpc, common_pb2, critic_pb2, critic_pb2_grpc  # noqa: E402
 

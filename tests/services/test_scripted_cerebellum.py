@@ -12,11 +12,11 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from service_doubles import channel, wire  # noqa: E402
 
-from robot_agent.robot import RobotObservation  # noqa: E402
 from robot_agent.twin.env import TablewareEnv, TwinConfig  # noqa: E402
 from services.common.testing import RunningServer, serve_in_thread  # noqa: E402
 from trisystem import vocabulary  # noqa: E402
 from trisystem.codec import chunk_from_proto  # noqa: E402
+from trisystem.observation import RobotObservation  # noqa: E402
 from trisystem.progress import TAU_SUCC  # noqa: E402
 from trisystem.v1 import (  # noqa: E402
     brain_pb2,
@@ -79,7 +79,11 @@ def test_horizon_option() -> None:
     with serve_in_thread("cerebellum", "scripted", {"horizon": "20"}) as srv:
         card = cerebellum_pb2_grpc.CerebellumStub(channel(srv)).Describe(common_pb2.DescribeRequest(), timeout=5)
     assert card.horizon == 20
-    with pytest.raises(ValueError, match="at least 1"), serve_in_thread("cerebellum", "scripted", {"horizon": "0"}):
+    with pytest.raises(ValueError, match="horizon=0: must be in 1"), \
+            serve_in_thread("cerebellum", "scripted", {"horizon": "0"}):
+        pass
+    with pytest.raises(ValueError, match="horizon='many': expected an integer"), \
+            serve_in_thread("cerebellum", "scripted", {"horizon": "many"}):
         pass
 
 

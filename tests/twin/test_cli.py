@@ -62,7 +62,7 @@ def test_expert_eval_writes_the_json_table(tmp_path, capsys):
 
 
 def test_collect_records_a_loadable_dataset(tmp_path):
-    from robot_agent.twin.recording import LeRobotDataset
+    from trisystem.dataset.reader import LeRobotDataset
 
     out = tmp_path / "ds"
     argv = ["twin", "collect", "--scenario", "fallen", "--episodes", "1", "--seed-start", "2", "--max-steps", "20",

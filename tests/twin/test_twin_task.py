@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from robot_agent.robot import ObjectPose, PrivilegedTruth
 from robot_agent.twin import scene, task
 from robot_agent.twin.tableware import PLATE
+from trisystem.observation import ObjectPose, PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
 
 

@@ -8,6 +8,13 @@ memory:
   accident: accident happened
   stagnation: stagnation timeout
 
+# The layouts an episode can start from (paper §4.1), in this order: the twin seeds each layout from its index.
+scenarios:
+  - {name: ordered, text: "objects laid out in order, cups on the right"}
+  - {name: scattered, text: "objects scattered over the table"}
+  - {name: left_cup, text: "a cup beyond the right arm's reach (out of distribution for training)"}
+  - {name: fallen, text: "ordered, and a cup is knocked over during the episode"}
+
 # The paper's phrasing. `object` is what the subtask moves, `target` where it ends up.
 subtasks:
   - text: pick and place the large bowl

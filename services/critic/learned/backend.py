@@ -1,75 +1,87 @@
 """The ``florence2`` Critic backend: a learned Florence-2 critic loaded from a checkpoint directory.
 
-Options (strings, from the server's config):
-- ``checkpoint``: a directory written by ``trisystem critic train`` (default: the committed ``models/critic/tiny``);
-- or ``recipe=base`` with ``weights_dir``: real Florence-2-base weights from a local directory (not fine-tuned
-  into the verdict format, so expect ``no_verdict`` until trained);
-- ``threads`` (default 1), ``constrained`` (default true), ``min_valid_mass`` (default 0.5), ``aci_threshold``
-  (default: the checkpoint's calibration, else 0.5), ``task`` (vocabulary),
-  ``image_size`` (the camera frames the robot sends, default 224; the model resizes them to its own views).
+It loads a checkpoint directory written by ``trisystem critic train`` (default: the committed
+``models/critic/tiny``), or real Florence-2-base weights from a local directory (``recipe=base`` with
+``weights_dir``; not fine-tuned into the verdict format, so expect ``no_verdict`` until trained). Its options are
+``Florence2CriticOptions``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from robot_agent.robot import RobotObservation
-from services.common.backend import Card
-from services.critic.backend import CriticBackend, Verdict
+from services.common.backend import BackendOptions, Card
+from services.common.learned.checkpoint import checkpoint_sha256, file_sha256
+from services.critic.backend import CriticBackend
 from services.critic.learned import model as M
-from services.critic.learned.calibrate import load_calibration
+from services.critic.learned.checkpoint import load_calibration
 from services.critic.learned.decoding import DecodeConfig, predict
 from trisystem import vocabulary
+from trisystem.observation import RobotObservation
 from trisystem.progress import BINS
+from trisystem.verdict import Verdict
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[3] / "models" / "critic" / "tiny"
 
 
-def _flag(value: str) -> bool:
-    v = value.strip().lower()
-    if v not in ("1", "0", "true", "false", "yes", "no"):
-        raise ValueError(f"expected a boolean option, got {value!r}")
-    return v in ("1", "true", "yes")
+@dataclass(frozen=True)
+class Florence2CriticOptions(BackendOptions):
+    checkpoint: str = ""  # a trained checkpoint directory; "" = the committed models/critic/tiny
+    recipe: str = ""  # "base" with weights_dir: real Florence-2-base weights, not fine-tuned
+    weights_dir: str = ""
+    threads: int = 1
+    constrained: bool = True
+    min_valid_mass: float = 0.5
+    aci_threshold: float | None = None  # None: the checkpoint's calibration, else 0.5
+    image_size: int = 224  # the camera frames the robot sends; the model resizes them to its views
+
+    def __post_init__(self) -> None:
+        if self.recipe not in ("", "base"):
+            raise ValueError(f"option recipe={self.recipe!r}: only 'base' (with weights_dir) is loaded by name")
+        if self.recipe == "base" and not self.weights_dir:
+            raise ValueError("recipe=base needs weights_dir (a local Florence-2 directory)")
+        if self.threads < 1 or self.image_size < 1:
+            raise ValueError(f"options threads={self.threads} and image_size={self.image_size} must be >= 1")
 
 
 class Florence2Critic(CriticBackend):
     """C_phi(O_t, g_t) with a Florence-2 model: tiles the three cameras, answers one verdict per call."""
 
     name = "florence2"
+    Options = Florence2CriticOptions
+    options: Florence2CriticOptions
 
-    def __init__(self, options: dict[str, str] | None = None) -> None:
+    def __init__(self, options: Mapping[str, str] | None = None) -> None:
         super().__init__(options)
+        o = self.options
         self.critic: M.CriticModel | None = None
         self.sha256 = ""
         self.calibration: dict = {}
-        self.decode = DecodeConfig(constrained=_flag(self.options.get("constrained", "true")),
-                                   min_valid_mass=float(self.options.get("min_valid_mass", "0.5")),
-                                   aci_threshold=float(self.options.get("aci_threshold", "0.5")))
-        self.threads = int(self.options.get("threads", "1"))
-        self.image_size = int(self.options.get("image_size", "224"))
-        self.vocab = vocabulary.load(self.options.get("task", "arrange_tableware"))
+        self.decode = DecodeConfig(constrained=o.constrained, min_valid_mass=o.min_valid_mass,
+                                   aci_threshold=0.5 if o.aci_threshold is None else o.aci_threshold)
+        self.vocab = vocabulary.load(o.task)
 
     def load(self) -> None:
-        torch.set_num_threads(self.threads)
-        weights_dir = self.options.get("weights_dir", "")
-        if self.options.get("recipe", "") == "base" or (weights_dir and "checkpoint" not in self.options):
-            if not weights_dir:
-                raise ValueError("recipe=base needs weights_dir (a local Florence-2 directory)")
-            self.critic = M.build(M.get_recipe("base", weights_dir=weights_dir))
+        o = self.options
+        torch.set_num_threads(o.threads)
+        if o.recipe == "base" or (o.weights_dir and not o.checkpoint):
+            self.critic = M.build(M.get_recipe("base", weights_dir=o.weights_dir))
             self.critic.model.eval()
-            weights = next(iter(sorted(Path(weights_dir).glob("*.safetensors"))), None)
-            self.sha256 = M.file_sha256(weights) if weights else ""
+            weights = next(iter(sorted(Path(o.weights_dir).glob("*.safetensors"))), None)
+            self.sha256 = file_sha256(weights) if weights else ""
             return
-        path = Path(self.options.get("checkpoint", str(DEFAULT_CHECKPOINT)))
+        path = Path(o.checkpoint or DEFAULT_CHECKPOINT)
         self.critic = M.load(path)
-        self.sha256 = M.checkpoint_sha256(path)
+        self.sha256 = checkpoint_sha256(path)
         self.calibration = load_calibration(path)
-        if "aci_threshold" in self.calibration and "aci_threshold" not in self.options:
+        if "aci_threshold" in self.calibration and o.aci_threshold is None:
             self.decode = dataclasses.replace(self.decode, aci_threshold=float(self.calibration["aci_threshold"]))
 
     def _require(self) -> M.CriticModel:
@@ -92,7 +104,7 @@ class Florence2Critic(CriticBackend):
         if self.calibration:
             extra["tau_succ"] = json.dumps({g: c["tau_succ"] for g, c in self.calibration["subtasks"].items()})
         return Card(backend=self.name, checkpoint_sha256=self.sha256, cameras=critic.recipe.cameras, bins=BINS,
-                    image_size=self.image_size, task=self.vocab.task, extra=extra)
+                    image_size=self.options.image_size, task=self.vocab.task, extra=extra)
 
     def evaluate(self, obs: RobotObservation, subtask: str) -> Verdict:
         critic = self._require()

@@ -12,6 +12,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from services.common.learned.florence2 import num_image_tokens, to_pixels
 from services.critic.learned import model as M
 from services.critic.learned.decoding import predict
 from trisystem.views import CAMERAS, tile_views
@@ -40,7 +41,7 @@ def _separate_views(critic: M.CriticModel, views: np.ndarray) -> Callable[[], ob
 
     @torch.inference_mode()
     def fn() -> object:
-        feats = model.get_image_features(M.to_pixels(views)).pooler_output  # (3, tokens, d)
+        feats = model.get_image_features(to_pixels(views)).pooler_output  # (3, tokens, d)
         embeds = torch.cat([feats.reshape(1, -1, feats.shape[-1]), model.get_input_embeddings()(prompt)], dim=1)
         return model(inputs_embeds=embeds, decoder_input_ids=start).logits
 
@@ -66,7 +67,7 @@ def run(n: int = 50) -> dict[str, object]:
                                    "image_tokens": grid.n_image_tokens}
         stacked = np.stack(views)
         results[f"separate_3x{v}"] = {**_time(_separate_views(row, stacked), n),
-                                      "image_tokens": 3 * M.num_image_tokens(row.model.config.vision_config, v, v)}
+                                      "image_tokens": 3 * num_image_tokens(row.model.config.vision_config, v, v)}
     finally:
         torch.set_num_threads(threads)
     print(json.dumps(results, indent=2))

@@ -29,9 +29,16 @@ from typing import Any
 
 import numpy as np
 
+from services.critic.learned import data as D
+from services.critic.learned import model as M
+from services.critic.learned.checkpoint import CALIBRATION_FILE, checkpoint_labels
+from services.critic.learned.metrics import compute
+from services.critic.learned.model import META_FILE
+from services.critic.learned.predictions import run_predictions
+from trisystem.dataset.reader import open_dataset
+from trisystem.jsonable import json_safe
 from trisystem.progress import N_STAG, TAU_SUCC
 
-CALIBRATION_FILE = "calibration.json"
 ACI_THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98)
 
 
@@ -41,12 +48,6 @@ class CalibrationConfig:
     early_weight: float = 2.0
     margin: float = 1.5
     min_n_stag: int = 20
-
-
-def load_calibration(checkpoint: Path | str) -> dict[str, Any]:
-    """The calibration written next to a checkpoint, or ``{}`` when it has none."""
-    path = Path(checkpoint) / CALIBRATION_FILE
-    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def longest_stall(values: np.ndarray) -> int:
@@ -102,8 +103,6 @@ def calibrate_subtask(segments: list[np.ndarray], lmax: float, config: Calibrati
 def calibrate_aci_threshold(preds: list, default: float = 0.5) -> dict[str, Any]:
     """The ``<aci>`` threshold with the best recall minus false alarms per episode on ``preds``
     (``metrics.EpisodePredictions`` with diagnostics), and the figures of every candidate."""
-    from services.critic.learned.metrics import compute
-
     table = []
     for t in ACI_THRESHOLDS:
         fig = compute([p.rethreshold(t) for p in preds])
@@ -121,17 +120,13 @@ def calibrate(checkpoint: Path, data: list[Path], episodes: list[int] | None = N
 
     Without ``episodes``: the checkpoint's validation split when ``data`` are its training datasets, else every
     episode of ``data``."""
-    from services.critic.learned import data as D
-    from services.critic.learned import model as M
-    from services.critic.learned.evaluate import checkpoint_labels, run_predictions
-
-    meta = json.loads((Path(checkpoint) / "critic.json").read_text())
+    meta = json.loads((Path(checkpoint) / META_FILE).read_text())
     trained_on = [Path(d).resolve() for d in meta.get("data", [])]
     if episodes is None and trained_on == [Path(d).resolve() for d in data]:
         episodes = list(meta.get("val_episodes", [])) or None
     critic = M.load(checkpoint)
     label_cfg, lmax, source = checkpoint_labels(checkpoint)
-    ds = D.open_dataset(data)
+    ds = open_dataset(data)
     labels = D.label_episodes(ds, D.episode_segments(ds, source, label_cfg, episodes), lmax, label_cfg)
     preds = run_predictions(critic, ds, labels, progress, other_stride=0)  # only the running subtask's
     per: dict[str, list[np.ndarray]] = {}
@@ -149,7 +144,5 @@ def calibrate(checkpoint: Path, data: list[Path], episodes: list[int] | None = N
         "config": config.__dict__,
         "subtasks": subtasks,
     }
-    from services.critic.learned.metrics import json_safe
-
     (Path(checkpoint) / CALIBRATION_FILE).write_text(json.dumps(json_safe(doc), indent=2) + "\n")
     return doc

@@ -1,24 +1,21 @@
-"""Critic training and evaluation data from recorded LeRobot v3.0 datasets (``robot_agent/twin/recording.py``).
+"""Critic training and evaluation data from recorded LeRobot v3.0 datasets (``trisystem.dataset``).
 
 Segments come from a per-frame subtask column chosen by ``source``: ``"gt"`` reads ``subtask_gt`` (the twin's
 truth), ``"auto"`` reads ``subtask_auto`` (the annotation pipeline); both go through ``labels.find_segments``.
-Anomaly flags are always ``anomaly_gt``. Frames are decoded once, tiled for the model (``trisystem.views``) and
-kept in a uint8 ``.npy`` cache (memory-mapped) so that training epochs and resumed runs do not decode video again.
+Anomaly flags are always ``anomaly_gt``. Frames are decoded once, tiled for the model and cached by the toolkit
+(``services.common.learned.tiles``).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from robot_agent.twin.faults import ANOMALY_KINDS
-from robot_agent.twin.recording import LeRobotDataset
+from services.common.learned.florence2 import ModelRecipe
+from services.common.learned.tiles import cached_tiles
 from services.critic.learned.labels import (
     DEFAULT_LABELS,
     LabelConfig,
@@ -29,8 +26,9 @@ from services.critic.learned.labels import (
     segment_labels,
 )
 from trisystem import vocabulary
+from trisystem.dataset.columns import ACCIDENT_FAULTS
+from trisystem.dataset.reader import DatasetUnion
 from trisystem.progress import ANOMALY_TOKEN, value_to_bin
-from trisystem.views import Box, tile_views
 
 
 @dataclass(frozen=True)
@@ -48,48 +46,6 @@ class EpisodeLabels:
     meta: dict
     extra: tuple[tuple[int, str], ...] = ()  # (frame, subtask): <aci> targets past an anomalous segment's end
     other: Mapping[str, np.ndarray] = field(default_factory=dict)  # subtask -> (T,) V when asked on others' frames
-
-
-class DatasetUnion:
-    """Several recorded datasets read as one (episodes numbered in order); the reader API the Critic uses."""
-
-    def __init__(self, roots: Sequence[str | Path]) -> None:
-        if not roots:
-            raise ValueError("no dataset given")
-        self.parts = [LeRobotDataset(r) for r in roots]
-        self.root = Path(roots[0])
-        self.roots = [p.root for p in self.parts]
-        cams = {p.cameras for p in self.parts}
-        if len(cams) != 1:
-            raise ValueError(f"datasets disagree on cameras: {sorted(cams)}")
-        self.cameras: tuple[str, ...] = self.parts[0].cameras
-        self._index = [(k, i) for k, p in enumerate(self.parts) for i in range(p.num_episodes)]
-
-    @property
-    def num_episodes(self) -> int:
-        return len(self._index)
-
-    def _where(self, episode_index: int) -> tuple[LeRobotDataset, int]:
-        if not 0 <= episode_index < len(self._index):
-            raise IndexError(f"episode {episode_index} out of range ({len(self._index)} episodes)")
-        k, i = self._index[episode_index]
-        return self.parts[k], i
-
-    def episode(self, episode_index: int) -> Any:
-        ds, i = self._where(episode_index)
-        return ds.episode(i)
-
-    def iter_frames(self, episode_index: int, camera: str) -> Iterator[np.ndarray]:
-        ds, i = self._where(episode_index)
-        return ds.iter_frames(i, camera)
-
-    def key(self) -> str:
-        return "|".join(str(r.resolve()) for r in self.roots)
-
-
-def open_dataset(roots: str | Path | Sequence[str | Path]) -> DatasetUnion:
-    """The recorded dataset(s) at ``roots``; ``FileNotFoundError`` naming a path that is not one."""
-    return DatasetUnion([roots] if isinstance(roots, (str, Path)) else list(roots))
 
 
 def episode_segments(ds: DatasetUnion, source: str = "gt", config: LabelConfig = DEFAULT_LABELS,
@@ -112,7 +68,7 @@ def episode_segments(ds: DatasetUnion, source: str = "gt", config: LabelConfig =
 def accident_frames(faults: Sequence[str], push_frame: int | None = None) -> list[int]:
     """Frames where an accident starts, as far as the recording pins them: rises of an anomaly-kind fault (a drop,
     the push) and the recorded push frame."""
-    out = [f for f, k in enumerate(faults) if k in ANOMALY_KINDS and (f == 0 or faults[f - 1] != k)]
+    out = [f for f, k in enumerate(faults) if k in ACCIDENT_FAULTS and (f == 0 or faults[f - 1] != k)]
     if push_frame is not None and int(push_frame) >= 0:
         out.append(int(push_frame))
     return sorted(set(out))
@@ -196,16 +152,6 @@ def corpus_lmax(ds: DatasetUnion, train: Sequence[int], source: str, config: Lab
     return lmax_per_subtask([s for ss in segs.values() for s in ss], config)
 
 
-def episode_tiles(ds: DatasetUnion, index: int, cameras: Sequence[str], view_size: int,
-                  crops: Mapping[str, Box] | None = None) -> Iterator[np.ndarray]:
-    """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
-    missing = [c for c in cameras if c not in ds.cameras]
-    if missing:
-        raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
-    streams = [ds.iter_frames(index, c) for c in cameras]
-    for views in zip(*streams, strict=True):
-        yield tile_views(dict(zip(cameras, views, strict=True)), cameras, view_size, crops)
-
 
 @dataclass
 class FrameSet:
@@ -270,40 +216,16 @@ def select_frames(labels: Sequence[EpisodeLabels], stride: int, other_stride: in
     return out
 
 
-def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, cameras: Sequence[str],
-                    view_size: int, cache_dir: Path, progress: bool = True,
-                    crops: Mapping[str, Box] | None = None, other_stride: int = 0) -> FrameSet:
+def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, recipe: ModelRecipe,
+                    cache_dir: Path, progress: bool = True, other_stride: int = 0) -> FrameSet:
     """Decode, tile and cache the selected frames (reusing a cache made from the same inputs)."""
     picks = select_frames(labels, stride, other_stride)
     if not picks:
         raise ValueError(f"no labeled frames in {ds.root} (no subtask segments?)")
     frames = sorted({(p.episode, p.frame) for p in picks})
     row_of = {ef: r for r, ef in enumerate(frames)}
-    inputs = [ds.key(), frames, list(cameras), view_size, sorted((crops or {}).items())]
-    key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    path = cache_dir / f"tiles-{key[:16]}.npy"
-    shape = (len(frames), view_size, view_size * len(cameras), 3)
-    if not (path.exists() and np.load(path, mmap_mode="r").shape == shape):
-        tmp = path.with_suffix(".tmp.npy")
-        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
-        wanted: dict[int, dict[int, int]] = {}
-        for (e, f), row in row_of.items():
-            wanted.setdefault(e, {})[f] = row
-        it = wanted.items()
-        if progress:
-            from tqdm import tqdm
-
-            it = tqdm(it, total=len(wanted), desc="decoding episodes", unit="ep")
-        for e, rows in it:
-            for f, tile in enumerate(episode_tiles(ds, e, cameras, view_size, crops)):
-                if f in rows:
-                    arr[rows[f]] = tile
-        arr.flush()
-        del arr
-        tmp.rename(path)
     return FrameSet(
-        tiles=np.load(path, mmap_mode="r"),
+        tiles=cached_tiles(ds, frames, recipe, cache_dir, progress),
         row=np.array([row_of[(p.episode, p.frame)] for p in picks]),
         episode=np.array([p.episode for p in picks]),
         frame=np.array([p.frame for p in picks]),

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from services.critic.backend import Verdict
 from services.critic.learned.model import CriticModel
 from trisystem.progress import ANOMALY_TOKEN, BINS, bin_to_value
+from trisystem.verdict import Verdict
 
 
 @dataclass(frozen=True)

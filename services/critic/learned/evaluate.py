@@ -8,7 +8,6 @@ thread for single observations, the way the server answers (three 224² frames i
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,106 +15,28 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.common.learned.bench import latency, one_thread
+from services.common.learned.checkpoint import checkpoint_sha256
 from services.critic.learned import data as D
 from services.critic.learned import model as M
-from services.critic.learned.calibrate import load_calibration
+from services.critic.learned.checkpoint import checkpoint_labels, load_calibration
 from services.critic.learned.decoding import DEFAULT_DECODE, DecodeConfig, predict
-from services.critic.learned.labels import LabelConfig
-from services.critic.learned.metrics import EpisodePredictions, MetricConfig, OtherAnswers, compute, json_safe
+from services.critic.learned.metrics import EpisodePredictions, MetricConfig, compute
+from services.critic.learned.predictions import run_predictions
+from trisystem.dataset.reader import open_dataset
+from trisystem.jsonable import json_safe
 
 GOALS = {"voc": 0.95, "aci_recall": 0.95, "false_alarms_per_episode": 0.1, "hz": 20.0}
 
 
-def checkpoint_labels(path: Path) -> tuple[LabelConfig, dict[str, float], str]:
-    """The label config, L_max^g and label source a checkpoint was trained with."""
-    meta = json.loads((Path(path) / "critic.json").read_text())
-    if "lmax" not in meta:
-        raise ValueError(f"{path}: critic.json has no lmax (not a trained checkpoint)")
-    return LabelConfig(**meta["labels"]), dict(meta["lmax"]), meta.get("source", "gt")
-
-
-def predict_episode(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, batch: int = 32,
-                    decode: DecodeConfig = DEFAULT_DECODE, recall_window: int = 10,
-                    other_stride: int = 5) -> EpisodePredictions:
-    """The Critic's verdict on every labeled frame of one episode, plus each accident's ``<aci>`` shares up to
-    ``recall_window`` frames past its onset (asking the accident's subtask past its segment's end, as the runtime
-    would), plus, on every ``other_stride``-th frame, the questions about each subtask that does not run there but
-    has a target (0 = none)."""
-    kind = np.full(el.length, "", dtype=object)
-    value = np.full(el.length, np.nan)
-    p_aci = np.zeros(el.length)
-    bin_value = np.full(el.length, np.nan)
-    extra: dict[int, list[int]] = {}  # frame -> onsets whose subtask must be asked there (past a segment's end)
-    asked: dict[int, dict[int, float]] = {}  # onset -> frame -> p_aci of those questions
-    onset_subtask: dict[int, str] = {}
-    for seg in el.segments:
-        if seg.onset is not None:
-            asked[seg.onset] = {}
-            onset_subtask[seg.onset] = seg.subtask
-            for f in range(seg.onset, min(el.length, seg.onset + recall_window + 1)):
-                if f >= seg.end and el.subtask[f] != seg.subtask:
-                    extra.setdefault(f, []).append(seg.onset)
-    other: list[tuple[int, str, str, float]] = []  # (frame, subtask, kind, value)
-    # queue entries: (frame, subtask asked, why: "own" | "onset" | "other", the onset when "onset", tile)
-    buf: list[tuple[int, str, str, int, np.ndarray]] = []
-
-    def flush() -> None:
-        res = predict(critic, np.stack([e[-1] for e in buf]), [e[1] for e in buf], decode)
-        for (f, g, why, onset, _), r in zip(buf, res, strict=True):
-            p = r.p_aci if r.verdict.kind != "no_verdict" else 0.0
-            if why == "other":
-                other.append((f, g, r.verdict.kind, np.nan if r.verdict.value is None else r.verdict.value))
-            elif why == "onset":
-                asked[onset][f] = p
-            else:
-                kind[f] = r.verdict.kind
-                p_aci[f] = p
-                bin_value[f] = r.bin_value
-                if r.verdict.value is not None:
-                    value[f] = r.verdict.value
-        buf.clear()
-
-    for f, tile in enumerate(D.episode_tiles(ds, el.index, critic.recipe.cameras, critic.recipe.view_size,
-                                             critic.recipe.crops)):
-        if el.subtask[f]:
-            buf.append((f, str(el.subtask[f]), "own", -1, tile))
-            if other_stride and f % other_stride == 0:
-                buf.extend((f, g, "other", -1, tile) for g, v in el.other.items() if np.isfinite(v[f]))
-        buf.extend((f, onset_subtask[o], "onset", o, tile) for o in extra.get(f, []))
-        if len(buf) >= batch:
-            flush()
-    if buf:
-        flush()
-    onset_p = {seg.onset: np.array([asked[seg.onset].get(f, p_aci[f])
-                                    for f in range(seg.start, min(el.length, seg.onset + recall_window + 1))])
-               for seg in el.segments if seg.onset is not None}
-    frames, subtasks, kinds, values = zip(*other, strict=True) if other else ((), (), (), ())
-    answers = OtherAnswers(np.array(frames, dtype=int), tuple(subtasks), np.array(kinds, dtype=object),
-                           np.array(values, dtype=float))
-    return EpisodePredictions(el, kind, value, p_aci, bin_value, onset_p, decode.aci_threshold, answers)
-
-
 def measure_latency(critic: M.CriticModel, ds: Any, el: D.EpisodeLabels, n: int = 200) -> dict[str, float]:
     """Single-observation latency on one thread: raw camera frames -> tiles -> verdict."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        streams = [ds.iter_frames(el.index, c) for c in critic.recipe.cameras]
-        frames = [dict(zip(critic.recipe.cameras, views, strict=True))
-                  for _, views in zip(range(n), zip(*streams, strict=True), strict=False)]
-        subtask = next((s for s in el.subtask if s), "")
-        for obs in frames[:5]:
-            predict(critic, critic.tile(obs)[None], [subtask])
-        times = []
-        for obs in frames:
-            t0 = time.perf_counter()
-            predict(critic, critic.tile(obs)[None], [subtask])
-            times.append(time.perf_counter() - t0)
-    finally:
-        torch.set_num_threads(threads)
-    ms = np.array(times) * 1000
-    return {"calls": len(ms), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "mean_ms": float(ms.mean()), "hz": float(1000.0 / ms.mean()), "threads": 1}
+    streams = [ds.iter_frames(el.index, c) for c in critic.recipe.cameras]
+    frames = [dict(zip(critic.recipe.cameras, views, strict=True))
+              for _, views in zip(range(n), zip(*streams, strict=True), strict=False)]
+    subtask = next((s for s in el.subtask if s), "")
+    with one_thread():
+        return latency([lambda obs=obs: predict(critic, critic.tile(obs)[None], [subtask]) for obs in frames])
 
 
 def plot(preds: list[EpisodePredictions], path: Path, n: int = 3) -> None:
@@ -165,22 +86,13 @@ class EvalArgs:
     progress: bool = True
 
 
-def run_predictions(critic: M.CriticModel, ds: Any, labels: list[D.EpisodeLabels], progress: bool = True,
-                    decode: DecodeConfig = DEFAULT_DECODE, other_stride: int = 5) -> list[EpisodePredictions]:
-    """Predictions for every episode in ``labels``, with a progress bar (``predict_episode``)."""
-    from tqdm import tqdm
-
-    return [predict_episode(critic, ds, el, decode=decode, other_stride=other_stride)
-            for el in tqdm(labels, desc="evaluating", unit="ep", disable=not progress)]
-
-
 def evaluate(args: EvalArgs) -> dict[str, Any]:
     """Evaluate a checkpoint on a dataset; writes and returns the figures."""
     torch.set_num_threads(args.threads)
     critic = M.load(args.checkpoint)
     label_cfg, lmax, source = checkpoint_labels(args.checkpoint)
     source = args.source or source
-    ds = D.open_dataset(args.data)
+    ds = open_dataset(args.data)
     segs = D.episode_segments(ds, source, label_cfg, args.episodes)
     labels = D.label_episodes(ds, segs, lmax, label_cfg)
     calib = load_calibration(args.checkpoint)
@@ -195,7 +107,7 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
         scenarios[s] = scenarios.get(s, 0) + 1
     result = {
         "checkpoint": str(args.checkpoint),
-        "checkpoint_sha256": M.checkpoint_sha256(args.checkpoint),
+        "checkpoint_sha256": checkpoint_sha256(args.checkpoint),
         "data": [str(d) for d in args.data],
         "label_source": source,
         "scenarios": scenarios,

@@ -28,27 +28,14 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from services.critic.learned.data import EpisodeLabels, completed_segments
 from trisystem.aci_gate import AciGate, GateConfig
 from trisystem.progress import TAU_SUCC
-
-
-def json_safe(obj: Any) -> Any:
-    """``obj`` with NaN/inf floats replaced by None, so that the JSON written is standard."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 def spearman(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> float:

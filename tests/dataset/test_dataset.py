@@ -10,8 +10,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from robot_agent.twin import recording as rec
 from trisystem import vocabulary
+from trisystem.dataset.columns import INFO_PATH, NO_SUBTASK_INDEX, STATS_PATH, TASKS_PATH, DatasetConfig, subtask_index
+from trisystem.dataset.reader import LeRobotDataset
+from trisystem.dataset.writeback import write_frame_columns, write_subtask_labels
+from trisystem.dataset.writer import DatasetWriter
 
 VOCAB = vocabulary.load()
 CAMS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
@@ -29,7 +32,7 @@ def _record(root, lengths=(25, 18), seed=0, append=False, config=None):
     """Write synthetic episodes; returns what was written, per episode."""
     rng = np.random.default_rng(seed)
     written = []
-    with rec.DatasetWriter(root, config or rec.DatasetConfig(), append=append) as w:
+    with DatasetWriter(root, config or DatasetConfig(), append=append) as w:
         for n in lengths:
             ep = w.begin_episode()
             state = rng.standard_normal((n, 14)).astype(np.float32)
@@ -54,15 +57,15 @@ def dataset(tmp_path_factory):
 
 def test_reader_round_trip(dataset):
     root, written = dataset
-    ds = rec.LeRobotDataset(root)
+    ds = LeRobotDataset(root)
     assert ds.num_episodes == 2 and ds.tasks == {0: VOCAB.instruction} and ds.cameras == CAMS
     for i, w in enumerate(written):
         ep = ds.episode(i)
         assert np.array_equal(ep.state, w["state"]) and ep.state.dtype == np.float32
         assert np.array_equal(ep.action, w["action"])
         assert list(ep.subtask()) == w["subtasks"]
-        assert list(ep.subtask_index()) == [rec.subtask_index(s) for s in w["subtasks"]]
-        assert ep.subtask_index()[-1] == rec.NO_SUBTASK_INDEX
+        assert list(ep.subtask_index()) == [subtask_index(s) for s in w["subtasks"]]
+        assert ep.subtask_index()[-1] == NO_SUBTASK_INDEX
         assert list(ep.anomaly) == w["anomaly"] and list(ep.fault) == w["fault"]
         assert np.allclose(ep.timestamp, np.arange(ep.length) / 20)
         assert list(ep.columns["frame_index"]) == list(range(ep.length))
@@ -76,7 +79,7 @@ def test_reader_round_trip(dataset):
 
 def test_pyarrow_and_datasets_load_the_same_values(dataset, tmp_path):
     root, written = dataset
-    files = [str(p) for p in rec.LeRobotDataset(root).data_files()]
+    files = [str(p) for p in LeRobotDataset(root).data_files()]
     table = pq.read_table(files)
     hf = datasets.load_dataset("parquet", data_files=files, split="train", cache_dir=str(tmp_path))
     state = np.concatenate([w["state"] for w in written])
@@ -90,7 +93,7 @@ def test_pyarrow_and_datasets_load_the_same_values(dataset, tmp_path):
 
 def test_info_json_matches_the_files(dataset):
     root, written = dataset
-    info = json.loads((root / rec.INFO_PATH).read_text())
+    info = json.loads((root / INFO_PATH).read_text())
     assert info["codebase_version"] == "v3.0" and info["fps"] == 20
     assert info["total_episodes"] == 2 and info["total_frames"] == 43 and info["total_tasks"] == 1
     feats = info["features"]
@@ -117,13 +120,13 @@ def test_info_json_matches_the_files(dataset):
         assert episodes[1][f"videos/{key}/to_timestamp"] == pytest.approx(43 / 20)
     assert [e["dataset_from_index"] for e in episodes] == [0, 25]
     assert [e["dataset_to_index"] for e in episodes] == [25, 43]
-    stats = json.loads((root / rec.STATS_PATH).read_text())
+    stats = json.loads((root / STATS_PATH).read_text())
     state = np.concatenate([w["state"] for w in written])
     assert np.allclose(stats["observation.state"]["mean"], state.mean(0), atol=1e-5)
     assert np.allclose(stats["observation.state"]["std"], state.std(0), atol=1e-5)
     assert stats["observation.state"]["count"] == [43]
     assert np.asarray(stats["observation.images.cam_high"]["mean"]).shape == (3, 1, 1)
-    tasks = pq.read_table(root / rec.TASKS_PATH).to_pandas()
+    tasks = pq.read_table(root / TASKS_PATH).to_pandas()
     assert tasks.loc[VOCAB.instruction, "task_index"] == 0
 
 
@@ -131,37 +134,37 @@ def test_subtask_write_back_round_trip(tmp_path):
     root = tmp_path / "ds"
     written = _record(root, lengths=(12, 9))
     auto = {0: [VOCAB.subtasks[1].text] * 12, 1: [""] * 4 + [VOCAB.subtasks[2].text] * 5}
-    assert rec.write_subtask_labels(root, "auto", auto) == ("subtask_auto", "subtask_index_auto")
-    ds = rec.LeRobotDataset(root)
+    assert write_subtask_labels(root, "auto", auto) == ("subtask_auto", "subtask_index_auto")
+    ds = LeRobotDataset(root)
     for i in (0, 1):
         ep = ds.episode(i)
         assert list(ep.subtask("auto")) == auto[i]
-        assert list(ep.subtask_index("auto")) == [rec.subtask_index(s) for s in auto[i]]
+        assert list(ep.subtask_index("auto")) == [subtask_index(s) for s in auto[i]]
         assert list(ep.subtask("gt")) == written[i]["subtasks"]  # truth untouched
         assert np.array_equal(ep.state, written[i]["state"])
     feats = ds.info["features"]
     assert feats["subtask_auto"]["dtype"] == "string" and feats["subtask_index_auto"]["dtype"] == "int64"
     # rewriting replaces, and episodes not given get the fill value
-    rec.write_subtask_labels(root, "auto", {1: [VOCAB.subtasks[0].text] * 9})
-    ds = rec.LeRobotDataset(root)
+    write_subtask_labels(root, "auto", {1: [VOCAB.subtasks[0].text] * 9})
+    ds = LeRobotDataset(root)
     assert list(ds.episode(0).subtask("auto")) == [""] * 12
     assert list(ds.episode(0).subtask_index("auto")) == [-1] * 12
     assert list(ds.episode(1).subtask("auto")) == [VOCAB.subtasks[0].text] * 9
     with pytest.raises(ValueError, match="reserved"):
-        rec.write_frame_columns(root, {"subtask_gt": {0: [""] * 12}}, {"subtask_gt": "string"})
+        write_frame_columns(root, {"subtask_gt": {0: [""] * 12}}, {"subtask_gt": "string"})
     with pytest.raises(ValueError, match="5 values for 12 frames"):
-        rec.write_subtask_labels(root, "auto", {0: [""] * 5})
+        write_subtask_labels(root, "auto", {0: [""] * 5})
     with pytest.raises(ValueError, match="not in the vocabulary"):
-        rec.write_subtask_labels(root, "auto", {0: ["juggle"] * 12})
+        write_subtask_labels(root, "auto", {0: ["juggle"] * 12})
 
 
 def test_append_adds_files_and_keeps_old_episodes(tmp_path):
     root = tmp_path / "ds"
     first = _record(root, lengths=(10,))
     with pytest.raises(FileExistsError, match="append=True"):
-        rec.DatasetWriter(root)
+        DatasetWriter(root)
     second = _record(root, lengths=(8, 6), seed=1, append=True)
-    ds = rec.LeRobotDataset(root)
+    ds = LeRobotDataset(root)
     assert ds.num_episodes == 3 and ds.info["total_frames"] == 24
     assert [e["data/file_index"] for e in ds.episodes] == [0, 1, 1]
     assert [e["meta/episodes/file_index"] for e in ds.episodes] == [0, 1, 1]
@@ -175,7 +178,7 @@ def test_append_adds_files_and_keeps_old_episodes(tmp_path):
 
 def test_discarded_episode_leaves_no_trace(tmp_path):
     root = tmp_path / "ds"
-    with rec.DatasetWriter(root) as w:
+    with DatasetWriter(root) as w:
         w.begin_episode()
         w.add_frame(np.zeros(14), np.zeros(14), {c: _frame(0, k) for k, c in enumerate(CAMS)})
         w.discard_episode()
@@ -183,7 +186,7 @@ def test_discarded_episode_leaves_no_trace(tmp_path):
         for i in range(3):
             w.add_frame(np.full(14, i), np.zeros(14), {c: _frame(i, k) for k, c in enumerate(CAMS)})
         w.end_episode()
-    ds = rec.LeRobotDataset(root)
+    ds = LeRobotDataset(root)
     assert ds.num_episodes == 1 and ds.episodes[0]["videos/observation.images.cam_high/file_index"] == 0
     assert ds.episode(0).video("cam_high").shape[0] == 3
     assert ds.episode(0).state[:, 0].tolist() == [0, 1, 2]
@@ -191,7 +194,7 @@ def test_discarded_episode_leaves_no_trace(tmp_path):
 
 def test_bad_frames_are_rejected(tmp_path):
     imgs = {c: _frame(0, k) for k, c in enumerate(CAMS)}
-    with rec.DatasetWriter(tmp_path / "ds") as w:
+    with DatasetWriter(tmp_path / "ds") as w:
         with pytest.raises(RuntimeError, match="begin_episode"):
             w.add_frame(np.zeros(14), np.zeros(14), imgs)
         w.begin_episode()
@@ -206,7 +209,7 @@ def test_bad_frames_are_rejected(tmp_path):
         with pytest.raises(ValueError, match="no frames"):
             w.end_episode()
     with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
-        rec.LeRobotDataset(tmp_path / "nothing")
+        LeRobotDataset(tmp_path / "nothing")
 
 
 def test_real_twin_frames_round_trip(tmp_path):
@@ -215,12 +218,12 @@ def test_real_twin_frames_round_trip(tmp_path):
 
     env = TablewareEnv(TwinConfig(render=True))
     spec = env.spec
-    config = rec.DatasetConfig(fps=int(spec.control_hz), cameras=spec.cameras, image_size=spec.image_size,
+    config = DatasetConfig(fps=int(spec.control_hz), cameras=spec.cameras, image_size=spec.image_size,
                                joint_names=spec.joint_names)
     states, actions, frames, subtasks = [], [], {c: [] for c in spec.cameras}, []
     try:
         obs = env.reset("ordered", 0)
-        with rec.DatasetWriter(tmp_path / "ds", config) as w:
+        with DatasetWriter(tmp_path / "ds", config) as w:
             w.begin_episode()
             for i in range(40):
                 action = spec.home.copy()
@@ -238,7 +241,7 @@ def test_real_twin_frames_round_trip(tmp_path):
             w.end_episode(scenario="ordered", seed=0, success=False)
     finally:
         env.close()
-    ep = rec.LeRobotDataset(tmp_path / "ds").episode(0)
+    ep = LeRobotDataset(tmp_path / "ds").episode(0)
     assert np.array_equal(ep.state, np.stack(states)) and np.array_equal(ep.action, np.stack(actions))
     assert list(ep.subtask()) == subtasks and subtasks[0] == VOCAB.subtasks[0].text
     assert np.allclose(ep.timestamp, np.arange(40) * 0.05, atol=1e-4)

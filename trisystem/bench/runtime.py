@@ -147,8 +147,8 @@ class _GrpcClient:
         import grpc
 
         from robot_agent.link import MAX_MESSAGE_BYTES
-        from robot_agent.robot import RobotObservation
         from trisystem import codec
+        from trisystem.observation import RobotObservation
         from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc
 
         self._codec = codec
@@ -256,9 +256,8 @@ def jitter(config: JitterConfig | None = None) -> dict[str, Any]:
         free_ports,
         http_json,
         robot_connected,
-        start_task,
-        wait_task,
     )
+    from trisystem.run import start_task, wait_task
 
     cfg = config or JitterConfig()
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before the twin imports mujoco

@@ -12,13 +12,13 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
+from trisystem.jsonable import json_safe
 
 PARTS: dict[str, str] = {
     "twin": "robot_agent.twin.bench",
     "scheduler": "orchestrator.bench",
     "services": "services.common.bench",
-    "transport": "robot_agent.bench",
+    "transport": "trisystem.bench.runtime",
 }
 
 
@@ -28,15 +28,6 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--json", type=Path, default=Path("bench/results/latest.json"), help="where to write")
     parser.set_defaults(func=_main)
 
-
-def _jsonable(x: object) -> object:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -48,6 +39,6 @@ def _main(args: argparse.Namespace) -> int:
         print(f"== {part} ==", flush=True)
         results[part] = importlib.import_module(PARTS[part]).run()
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(_jsonable(results), indent=2) + "\n")
+    args.json.write_text(json.dumps(json_safe(results), indent=2) + "\n")
     print(f"figures written to {args.json}")
     return 0

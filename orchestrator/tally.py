@@ -1,0 +1,52 @@
+"""What an episode counts as it runs, and the ``summary.json`` made of it at the end."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from orchestrator.link import RobotLink
+from orchestrator.scheduler import Scheduler
+from orchestrator.tasks import TaskStatus
+from trisystem.v1 import common_pb2
+
+
+def sim_time(obs: common_pb2.Observation | None) -> float | None:
+    """The twin's simulation time of an observation (seconds since the episode start); None off the twin."""
+    return float(obs.privileged.sim_time) if obs is not None and obs.HasField("privileged") else None
+
+
+@dataclass
+class EpisodeTally:
+    """The session's counters: subtasks named, chunks and actions sent or discarded, Critic answers, degradations."""
+
+    subtasks: list[str] = field(default_factory=list)
+    chunks_sent: int = 0
+    actions_sent: int = 0
+    chunks_discarded: dict[str, int] = field(default_factory=dict)
+    critic_evaluations: int = 0
+    verdicts_dropped: int = 0
+    degraded: list[dict[str, Any]] = field(default_factory=list)
+
+    def summary(self, status: TaskStatus, link: RobotLink, scheduler: Scheduler, epoch: int,
+                ended_at: float | None) -> dict[str, Any]:
+        """The content of ``summary.json`` for the task ``status`` on ``link``'s robot."""
+        sim = sim_time(link.latest)
+        hz = float(link.hello.control_hz) or None
+        return {
+            "task": status.id, "robot": link.id, "instruction": status.instruction,
+            "mode": str(status.mode), "scenario": status.scenario, "seed": status.seed,
+            "outcome": status.state, "reason": status.reason, "twin_success": status.twin_success,
+            "subtasks": list(self.subtasks),
+            "brain_calls": dict(status.brain_calls), "preemptions": dict(status.preemptions),
+            "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
+            "no_verdicts": scheduler.no_verdicts,
+            "held_ticks": scheduler.held_ticks, "aci_unconfirmed_ticks": scheduler.unconfirmed_ticks,
+            "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
+            "chunks_discarded": dict(self.chunks_discarded), "final_epoch": epoch,
+            "degraded": list(self.degraded),
+            "started_at": status.started_at, "ended_at": ended_at,
+            "duration_s": (ended_at or time.time()) - (status.started_at or time.time()),
+            "sim_time_s": sim, "steps": round(sim * hz) if sim is not None and hz else None,
+        }

@@ -1,0 +1,65 @@
+"""Camera frames to model input, for training and evaluation: a recorded episode's frames decoded camera by camera
+in lockstep and tiled by the recipe, a memory-mapped cache of the tiles a trainer needs (so that epochs and resumed
+runs do not decode video again), and the photometric augmentation every trainer applies."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from services.common.learned.florence2 import ModelRecipe
+from trisystem.dataset.reader import DatasetUnion
+
+
+def episode_tiles(ds: DatasetUnion, index: int, recipe: ModelRecipe) -> Iterator[np.ndarray]:
+    """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
+    missing = [c for c in recipe.cameras if c not in ds.cameras]
+    if missing:
+        raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
+    streams = [ds.iter_frames(index, c) for c in recipe.cameras]
+    for views in zip(*streams, strict=True):
+        yield recipe.tile(dict(zip(recipe.cameras, views, strict=True)))
+
+
+def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: ModelRecipe, cache_dir: Path,
+                 progress: bool = True) -> np.ndarray:
+    """The tiles of ``frames`` ((episode, frame) pairs, sorted) as a read-only memory map, row i for frames[i].
+
+    The cache file is keyed by the datasets, the frames and the recipe's views, and reused when it exists."""
+    inputs = [ds.key(), [list(f) for f in frames], list(recipe.cameras), recipe.view_size,
+              sorted(recipe.crops.items())]
+    key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"tiles-{key[:16]}.npy"
+    shape = (len(frames), *recipe.image_shape, 3)
+    if not (path.exists() and np.load(path, mmap_mode="r").shape == shape):
+        tmp = path.with_suffix(".tmp.npy")
+        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
+        wanted: dict[int, dict[int, int]] = {}
+        for row, (e, f) in enumerate(frames):
+            wanted.setdefault(e, {})[f] = row
+        it = wanted.items()
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(wanted), desc="decoding episodes", unit="ep")
+        for e, rows in it:
+            for f, tile in enumerate(episode_tiles(ds, e, recipe)):
+                if f in rows:
+                    arr[rows[f]] = tile
+        arr.flush()
+        del arr
+        tmp.rename(path)
+    return np.load(path, mmap_mode="r")
+
+
+def augment(tiles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Per-image brightness/contrast jitter (±10 %): rendering and lighting vary, geometry does not."""
+    x = tiles.astype(np.float32)
+    gain = rng.uniform(0.9, 1.1, size=(len(x), 1, 1, 1)).astype(np.float32)
+    bias = rng.uniform(-10, 10, size=(len(x), 1, 1, 1)).astype(np.float32)
+    return np.clip(x * gain + bias, 0, 255).astype(np.uint8)

@@ -1,0 +1,134 @@
+"""The training loop every learned model uses: AdamW with warm-up and a cosine or linear schedule, gradient
+clipping, validation after each epoch, a checkpoint and ``metrics.json`` after each epoch, and resume.
+
+A model hands the loop its parameters, the sample rows of one epoch, a batch loss and a validation; the loop owns
+the optimizer, the schedule, the shuffling, the progress bar and ``train_state.pt`` (optimizer, scheduler, epoch,
+history, RNG), from which a resumed run continues where the last finished epoch left it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from trisystem.jsonable import json_safe
+
+STATE_FILE = "train_state.pt"
+METRICS_FILE = "metrics.json"
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Optimizer and schedule of a recipe."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    epochs: int = 8
+    batch_size: int = 32
+    warmup_frac: float = 0.05
+    schedule: str = "cosine"  # "cosine" or "linear" (decay to 0 over all steps)
+    freeze_vision: bool = False
+    grad_clip: float = 1.0
+
+
+def lr_factor(cfg: OptimConfig, total: int) -> Callable[[int], float]:
+    """The learning-rate multiplier per step: linear warm-up over ``warmup_frac``, then cosine or linear decay."""
+    if cfg.schedule not in ("cosine", "linear"):
+        raise ValueError(f"schedule must be 'cosine' or 'linear', got {cfg.schedule!r}")
+    warm = int(cfg.warmup_frac * total)
+
+    def f(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        frac = (step - warm) / max(1, total - warm)
+        return 0.5 * (1 + math.cos(math.pi * frac)) if cfg.schedule == "cosine" else max(0.0, 1.0 - frac)
+
+    return f
+
+
+def will_resume(out: Path, resume: bool) -> bool:
+    """Whether a run asked to resume finds a state to resume from (else it starts afresh)."""
+    return resume and (out / STATE_FILE).exists()
+
+
+
+@dataclass
+class Loop:
+    """One training run. ``batch_loss(rows, rng)`` returns the loss of the samples ``rows`` (``rng`` for
+    augmentation); ``validate()`` returns the epoch's validation figures; ``save(epochs_done)`` writes the
+    checkpoint; ``metrics(history)`` is the document written to ``metrics.json``."""
+
+    out: Path
+    optim: OptimConfig
+    module: torch.nn.Module
+    params: list[torch.nn.Parameter]
+    epoch_rows: np.ndarray
+    batch_loss: Callable[[np.ndarray, np.random.Generator], torch.Tensor]
+    save: Callable[[int], None]
+    metrics: Callable[[list[dict[str, Any]]], dict[str, Any]]
+    validate: Callable[[], dict[str, Any]] | None = None
+    seed: int = 0
+    resume: bool = False
+    progress: bool = True
+
+    def run(self) -> dict[str, Any]:
+        """Train every epoch not done yet; returns the final ``metrics.json`` document ({} if none was written)."""
+        cfg = self.optim
+        self.out.mkdir(parents=True, exist_ok=True)
+        opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        steps_per_epoch = math.ceil(len(self.epoch_rows) / cfg.batch_size)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(cfg, steps_per_epoch * cfg.epochs))
+        history: list[dict[str, Any]] = []
+        start_epoch = 0
+        rng = np.random.default_rng(self.seed)
+        state_path = self.out / STATE_FILE
+        if will_resume(self.out, self.resume):
+            st = torch.load(state_path, weights_only=False)
+            opt.load_state_dict(st["optimizer"])
+            sched.load_state_dict(st["scheduler"])
+            start_epoch = st["epoch"]
+            history = st["history"]
+            rng.bit_generator.state = st["rng"]
+            torch.set_rng_state(st["torch_rng"])
+        for epoch in range(start_epoch, cfg.epochs):
+            self.module.train()
+            order = rng.permutation(self.epoch_rows)
+            t0 = time.monotonic()
+            losses = []
+            bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                       disable=not self.progress)
+            for step in bar:
+                rows = np.sort(order[step * cfg.batch_size:(step + 1) * cfg.batch_size])
+                loss = self.batch_loss(rows, rng)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+                opt.step()
+                sched.step()
+                losses.append(loss.item())
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                                      "lr": float(sched.get_last_lr()[0]), "seconds": time.monotonic() - t0}
+            if self.validate is not None:
+                self.module.eval()
+                record["val"] = self.validate()
+            history.append(record)
+            if self.progress:
+                tqdm.write(json.dumps(json_safe(record)))
+            self.save(epoch + 1)
+            torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1,
+                        "history": history, "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
+                       state_path)
+            (self.out / METRICS_FILE).write_text(json.dumps(json_safe(self.metrics(history)), indent=2) + "\n")
+        path = self.out / METRICS_FILE
+        return json.loads(path.read_text()) if path.exists() else {}
