@@ -1,5 +1,5 @@
 # Host networking, for machines whose container engine runs without a bridge network (such as the CI machine of this
-# project: a private dockerd with --bridge=none, DESIGN.md §8). Use it on top of compose.yaml:
+# project: a private dockerd with --bridge=none, docs/architecture.md, "Deployment"). Use it on top of compose.yaml:
 #
 #   docker compose -f compose.yaml -f compose.host.yaml up --wait
 #

@@ -1,4 +1,4 @@
-"""Scheduler decision overhead per critic tick (issue 3 §6; goal p99 <= 0.5 ms).
+"""Scheduler decision overhead per critic tick (goal p99 <= 0.5 ms).
 
 Times ``Scheduler.on_verdict`` alone (the pure Algorithm 1 step the critic loop runs per verdict) over a synthetic
 stream like a real episode's: rising progress with jitter, plateaus that reach the stagnation limit, an occasional

@@ -45,7 +45,7 @@ R = TypeVar("R")
 
 @dataclass(frozen=True)
 class Endpoints:
-    """Where the model servers listen (DESIGN.md §9 defaults)."""
+    """Where the model servers listen (docs/architecture.md, "Processes and ports")."""
 
     brain: str = defaults.address(defaults.BRAIN_PORT)
     cerebellum: str = defaults.address(defaults.CEREBELLUM_PORT)

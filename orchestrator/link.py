@@ -10,7 +10,7 @@ from trisystem.v1 import agent_pb2, common_pb2
 
 
 class RobotLink:
-    """The orchestrator's side of one ``AgentLink.Connect`` stream (DESIGN.md §2).
+    """The orchestrator's side of one ``AgentLink.Connect`` stream (docs/architecture.md, "Data flow").
 
     The stream's reader calls ``deliver_observation`` / ``deliver_report``; a running episode subscribes with
     ``on_observation`` / ``on_report``; ``send`` queues a message for the stream's writer.

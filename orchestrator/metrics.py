@@ -1,4 +1,5 @@
-"""The orchestrator's Prometheus metrics (DESIGN.md §7): one registry, names and base units as documented.
+"""The orchestrator's Prometheus metrics (``docs/architecture.md``, "Metrics"): one registry, names and base
+units as documented.
 
 Every series carries a ``robot`` label (one orchestrator may drive several robots). ``/metrics`` of the orchestrator's
 HTTP server exposes ``REGISTRY`` (see ``orchestrator.http``).

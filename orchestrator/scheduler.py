@@ -18,22 +18,20 @@ The scheduler decides; the caller (``orchestrator.session``) does what a ``Decis
 bump), reset the robot, query the Brain with m. One ``on_verdict`` call is one critic tick, so N_stag counts ticks.
 
 Two extensions, each turned off by one setting (``rearm_ticks`` 0 with ``aci_confirm`` 1 is Algorithm 1 to the
-letter). First, ``SchedulerConfig.rearm_ticks`` (20 by default; 0: off): once ``<aci>`` or
-"g completed" has fired, the same condition on the following ticks (the ``<aci>`` run goes on; V_t stays above
-tau_succ after the Brain answered g again, i.e. it disagrees) is held for up to ``rearm_ticks`` ticks instead of
-firing on every one; a tick on which the condition does not hold re-arms it, and so does a Brain answer naming a
-different subtask (a new question). Why: a learned Critic keeps a wrong verdict for a while, and the Brain, asked
-again, names the same subtask; to the letter, that is one preemption (a flush and a Brain call) per tick. Measured
-with the committed tiny Critic on 11 unseen twin episodes: 2 201 Brain calls (up to 787 in one episode) to the
-letter, 285 with ``rearm_ticks`` 20 (``services/critic/learned/README.md``). Held ``<aci>`` ticks count toward
-t_stag (no progress seen).
+letter):
 
-Second, ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``: 2 of 5 by default;
-``aci_confirm`` 1: off): l.8 fires on an ``<aci>`` once that many of the last ``aci_window`` critic ticks
-since the last trigger said ``<aci>``; an unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why:
-many of a learned Critic's false ``<aci>`` are single ticks, while a real accident keeps coming back. Measured
-offline on 16 held-out twin episodes with the committed Critic (``services/critic/learned/README.md``), its
-calibration redone for the gate: 20 false alarms to the letter, 11 with 2 of 5, the same 9 of 10 accidents caught.
+- ``SchedulerConfig.rearm_ticks`` (20 by default): once ``<aci>`` or "g completed" has fired, the same condition on
+  the following ticks (the ``<aci>`` run goes on; V_t stays above tau_succ after the Brain answered g again) is
+  held for up to ``rearm_ticks`` ticks instead of firing on every one. A tick on which the condition does not hold
+  re-arms it, and so does a Brain answer naming another subtask. Why: a learned Critic keeps a wrong verdict for a
+  while, and to the letter that is one preemption (a flush and a Brain call) per tick. Held ``<aci>`` ticks count
+  toward t_stag (no progress seen).
+- ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``, 2 of 5 by default): l.8 fires on an
+  ``<aci>`` once that many of the last ``aci_window`` critic ticks since the last trigger said ``<aci>``; an
+  unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why: many of a learned Critic's false ``<aci>``
+  are single ticks, while a real accident keeps coming back.
+
+What each extension measured is in ``services/critic/learned/README.md``.
 
 Modes (the paper's Table 1 rows, one runtime):
 

@@ -38,7 +38,8 @@ JPEG_QUALITY = 85
 
 
 def trisystem_home() -> Path:
-    """Where ``runs/`` goes: ``$TRISYSTEM_HOME``, else the working directory (DESIGN.md §9)."""
+    """Where ``runs/`` goes: ``$TRISYSTEM_HOME``, else the working directory (``docs/architecture.md``,
+    "Processes and ports")."""
     return Path(os.environ.get("TRISYSTEM_HOME") or Path.cwd())
 
 

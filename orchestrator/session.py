@@ -266,7 +266,7 @@ class Session:
             self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
                         epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=sim_time(obs), latency=timed.seconds,
                         dropped=stale)
-            if stale:  # computed for a plan that no longer runs (DESIGN §2)
+            if stale:  # computed for a plan that no longer runs (docs/architecture.md, "Epochs")
                 self.tally.verdicts_dropped += 1
                 continue
             if verdict.value is not None:
@@ -377,7 +377,7 @@ class Session:
     def _deliver_chunk(self, chunk: common_pb2.ActionChunk, subtask: str, seq: int, latency: float) -> None:
         reason = None
         if chunk.epoch < self.epoch:
-            reason = "stale_epoch"  # a replan happened while it was computed (DESIGN §2)
+            reason = "stale_epoch"  # a replan happened while it was computed (docs/architecture.md, "Epochs")
         elif chunk.epoch != self.epoch:
             reason = "wrong_epoch"
         else:

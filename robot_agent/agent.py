@@ -1,4 +1,4 @@
-"""The robot agent runtime: three small loops around one robot (DESIGN.md §2).
+"""The robot agent runtime: three small loops around one robot (docs/architecture.md, "Data flow").
 
 - the **link** thread (``robot_agent.link``) dials the orchestrator and turns ``AgentDown`` messages into buffer
   and robot commands;
@@ -54,7 +54,7 @@ class AgentConfig:
     control_hz: float | None = None
     capture_hz: float = 20.0  # upper bound; capture also waits until the previous observation was sent
     stats_every_s: float = 1.0  # how often CONTROL_STATS goes up
-    jpeg_quality: int | None = None  # None: raw frames (DESIGN.md §2); set for links between hosts
+    jpeg_quality: int | None = None  # None: raw frames (docs/architecture.md, "Data flow"); set for links between hosts
     log_path: Path | None = None  # JSON lines of every tick, for tests and offline checks
     log_capacity: int = 500_000  # ticks kept in memory (≈7 h at 20 Hz)
     # Scheduling of the execute loop: SCHED_FIFO at this priority where the OS allows it (None: leave it), and a

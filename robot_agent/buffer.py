@@ -1,4 +1,4 @@
-"""The agent's epoch-aware action buffer (DESIGN.md §2).
+"""The agent's epoch-aware action buffer (docs/architecture.md, "Data flow").
 
 Every chunk carries the plan epoch it was made for. A replan bumps the epoch; ``flush(epoch)`` only raises the
 buffer's floor epoch, and ``pop`` drops whatever lies below the floor when it reaches it, so flushing is an epoch

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds the local base image for docker/Dockerfile where no container registry can be reached (DESIGN.md §8):
+# Builds the local base image for docker/Dockerfile where no container registry can be reached (docs/architecture.md, "Deployment"):
 # a Debian bookworm root file system made by mmdebstrap with python3.11 (+venv), the EGL/Mesa libraries the twin's
 # renderer needs and the host's CA bundle (pip inside the build needs it: TLS is intercepted here), imported with
 # `docker import`. Like Debian's own container images it carries a policy-rc.d that keeps package scripts from

@@ -23,7 +23,7 @@ PROJECT=trisystem-e2e
 SCENARIO=${E2E_SCENARIO:-ordered}
 SEED=${E2E_SEED:-0}
 FIGURES=$ROOT/artifacts/compose-test.json
-# Host networking: the stack takes these loopback ports (DESIGN.md §9) and Prometheus's 9090.
+# Host networking: the stack takes these loopback ports (docs/architecture.md, "Processes and ports") and Prometheus's 9090.
 PORTS=(8700 8701 8711 8712 8713 9711 9712 9713 9090)
 
 say() { echo "compose-test: $*"; }

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A private Docker daemon for the project's container builds and the compose end-to-end test (DESIGN.md §8).
+# A private Docker daemon for the project's container builds and the compose end-to-end test (docs/architecture.md, "Deployment").
 #
 #   scripts/dockerd.sh start    start it (no-op when ours already runs), wait until it answers
 #   scripts/dockerd.sh stop     stop it by its pid file, then unmount what it left under its exec-root

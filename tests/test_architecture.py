@@ -76,3 +76,14 @@ def test_no_source_file_over_the_size_limit() -> None:
     long = {str(p.relative_to(ROOT)): n for part in PARTS for p in (ROOT / part).rglob("*.py")
             if "v1" not in p.relative_to(ROOT).parts and (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, f"split these modules (over {MAX_LINES} lines): {long}"
+
+
+def test_the_orchestrator_process_loads_no_model_or_simulator_library() -> None:
+    """What import-linter cannot see (imports made at run time): the orchestrator's modules, loaded as its process
+    loads them, bring in no torch, transformers, MuJoCo or PyOpenGL."""
+    probe = ("import sys, orchestrator.cli, orchestrator.service, orchestrator.api.routes; "
+             "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'transformers', 'mujoco', 'OpenGL', "
+             "'robot_agent', 'services', 'annotation'}))")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", f"the orchestrator process imports {done.stdout.strip()}"

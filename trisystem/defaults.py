@@ -1,4 +1,5 @@
-"""The loopback defaults of a local stack (DESIGN.md §9), in one place; every one can be overridden."""
+"""The loopback defaults of a local stack (``docs/architecture.md``, "Processes and ports"), in one place; every
+one can be overridden."""
 
 HOST = "127.0.0.1"
 HTTP_PORT = 8700  # orchestrator: panel, REST API, /metrics

@@ -45,7 +45,7 @@ def home_dir() -> Path:
 
 @dataclass
 class StackConfig:
-    """Ports and backends of the local stack (DESIGN.md §9 defaults)."""
+    """Ports and backends of the local stack (docs/architecture.md, "Processes and ports")."""
 
     host: str = "127.0.0.1"
     http_port: int = defaults.HTTP_PORT

@@ -1,7 +1,7 @@
 # Prometheus scrape config for the Tri-System runtime.
-# Every process runs on one host with host networking (DESIGN.md §8), so the targets are loopback addresses;
+# Every process runs on one host with host networking (docs/architecture.md, "Deployment"), so the targets are loopback addresses;
 # `make observe` (scripts/observe.sh) and docker/compose.yaml use this same file.
-# Ports (DESIGN.md §9): orchestrator HTTP 8700 (/metrics), each model server's /metrics on its gRPC port + 1000.
+# Ports (docs/architecture.md, "Processes and ports"): orchestrator HTTP 8700 (/metrics), each model server's /metrics on its gRPC port + 1000.
 # No target labels are added: the metrics carry their own `service` label (trisystem_rpc_seconds{service,method}),
 # and a target label of the same name would rename it to `exported_service`. The job name tells the process.
 global:

@@ -39,7 +39,7 @@ _rate = _checked(float, lambda v: 0.0 <= v <= 1.0, "a fault rate in [0, 1]")
 
 
 def home_path(text: str) -> Path:
-    """A command-line path; a relative one is taken under ``$TRISYSTEM_HOME`` when that is set (DESIGN.md §9)."""
+    """A command-line path; a relative one is taken under ``$TRISYSTEM_HOME`` when that is set."""
     path = Path(text).expanduser()
     home = os.environ.get("TRISYSTEM_HOME")
     return path if path.is_absolute() or not home else Path(home) / path

@@ -18,7 +18,8 @@ import numpy as np
 OBJECTS = ("plate", "large_bowl", "small_bowl", "cup_a", "cup_b")
 CUPS = ("cup_a", "cup_b")
 
-# Contact settings that held grasps by friction (DESIGN §5): condim 4 (torsional friction), friction 1.
+# Contact settings that held grasps by friction (measured when the twin was built): condim 4 (torsional
+# friction), friction 1.
 _FRICTION = (1.0, 0.02, 0.0001)
 # Stiff contacts (like the fingers'): soft ones let a held cup creep through the fingers
 _SOLREF = (0.005, 1.0)

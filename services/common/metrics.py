@@ -1,4 +1,4 @@
-"""Prometheus metrics of one model server, served over HTTP on their own port (DESIGN.md §7, §9).
+"""Prometheus metrics of one model server, served over HTTP on their own port (docs/architecture.md, "Metrics").
 
 Each server owns a ``CollectorRegistry`` so several servers can run in one process (tests) without their
 metrics colliding.

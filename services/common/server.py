@@ -1,4 +1,4 @@
-"""The one bootstrap of the three model servers (DESIGN.md §4).
+"""The one bootstrap of the three model servers (docs/architecture.md, "Model servers").
 
 A ``ModelServer`` wraps a backend in a grpc.aio server with ``grpc.health.v1`` (NOT_SERVING until the backend
 is loaded and warmed up), server reflection, ``Describe``, a Prometheus ``/metrics`` endpoint on its own port,
@@ -56,7 +56,7 @@ SERVICES: dict[str, str] = {
 @dataclass(frozen=True)
 class ServerConfig:
     """Where and how a model server listens. ``port`` 0 picks a free port; ``metrics_port`` None means
-    ``port + 1000`` (DESIGN.md §9), or a free port when ``port`` is 0."""
+    ``port + 1000`` (docs/architecture.md, "Processes and ports"), or a free port when ``port`` is 0."""
 
     host: str = "127.0.0.1"
     port: int = 0

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PROMETHEUS_YML = ROOT / "docker" / "prometheus" / "prometheus.yml"
 GRAFANA = ROOT / "docker" / "grafana"
 DASHBOARD = GRAFANA / "dashboards" / "trisystem.json"
-# DESIGN.md §9: the orchestrator's HTTP port and each model server's gRPC port + 1000.
+# docs/architecture.md, "Processes and ports": the orchestrator's HTTP port and each model server's gRPC port + 1000.
 SCRAPE_PORTS = {"orchestrator": 8700, "brain": 9711, "cerebellum": 9712, "critic": 9713}
 # The panels the observability issue asks for, by a word of their title.
 REQUIRED_PANELS = ("Brain (VLM) call rate by reason", "Critic evaluation rate", "Preemptions by reason",

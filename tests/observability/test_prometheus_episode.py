@@ -1,6 +1,6 @@
 """Observability on the real stack: one twin episode, then every /metrics endpoint passes ``promtool check metrics``
-and carries the documented names and labels (DESIGN.md §7), a real Prometheus (Debian's) running the config in
-``docker/prometheus`` reports the Brain calls by reason that the episode made, and every Grafana panel's PromQL names
+and carries the documented names and labels (``docs/architecture.md``, "Metrics"), a real Prometheus (Debian's)
+running the config in ``docker/prometheus`` reports the Brain calls by reason that the episode made, and every Grafana panel's PromQL names
 only metrics the services export and evaluates without error."""
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ BRAIN_REASONS = {"start", "completed", "anomaly", "stagnation", "chunk"}
 REQUIRED_PANELS = ("Brain (VLM) call rate by reason", "Critic evaluation rate", "Preemptions by reason",
                    "RPC latency quantiles by service (client side)", "Model time quantiles by service (server side)",
                    "Control-period jitter")
-# DESIGN.md §7: every metric and its labels (histograms: without "le").
+# docs/architecture.md, "Metrics": every metric and its labels (histograms: without "le").
 DOCUMENTED = {
     "orchestrator": {
         "trisystem_brain_calls": ("counter", {"robot", "reason"}),
