@@ -1,7 +1,7 @@
 """Observability on the real stack: one twin episode, then every /metrics endpoint passes ``promtool check metrics``
 and carries the documented names and labels (``docs/architecture.md``, "Metrics"), a real Prometheus (Debian's)
-running the config in ``docker/prometheus`` reports the Brain calls by reason that the episode made, and every Grafana panel's PromQL names
-only metrics the services export and evaluates without error."""
+running the config in ``docker/prometheus`` reports the Brain calls by reason that the episode made, and every
+Grafana panel's PromQL names only metrics the services export and evaluates without error."""
 
 from __future__ import annotations
 
