@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup proto test test-slow demo bench lint observe compose-test models
+.PHONY: setup proto test test-slow demo bench lint observe compose-test models data
 
 setup: $(STAMP) $(GEN)
 
@@ -39,6 +39,9 @@ bench: setup
 
 compose-test: setup
 	bash scripts/compose-test.sh
+
+data: setup
+	bash scripts/collect-data.sh
 
 models: setup
 	bash scripts/train-models.sh

@@ -145,6 +145,7 @@ class CollectSummary:
     frames: int
     success: int
     seconds: float
+    skipped: int = 0  # (scenario, seed) pairs already in the dataset (resume)
 
 
 def episode_metadata(result, fault_rate: float, cups_right_only: bool) -> dict:
@@ -164,16 +165,30 @@ def episode_metadata(result, fault_rate: float, cups_right_only: bool) -> dict:
         "segments/subtask_index": [int(x.subtask_index) for x in segs],
         "segments/outcome": [x.outcome for x in segs],
         "segments/fault": [x.fault for x in segs],
+        "segments/arm": [x.arm for x in segs],
+        "segments/subtask_explicit": [x.explicit for x in segs],
     }
+
+
+def recorded_pairs(out: Path) -> set[tuple[str, int]]:
+    """The (scenario, seed) pairs a dataset already holds (none when ``out`` holds no dataset yet)."""
+    from trisystem.dataset.columns import INFO_PATH
+    from trisystem.dataset.reader import LeRobotDataset
+
+    if not (out / INFO_PATH).exists():
+        return set()
+    return {(str(m["scenario"]), int(m["seed"])) for m in LeRobotDataset(out).episodes}
 
 
 def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, fault_rate: float = 0.0,
             cups_right_only: bool = False, append: bool = False, max_steps: int | None = None,
-            progress: bool = True) -> CollectSummary:
+            progress: bool = True, resume: bool = False, batch: int = 10) -> CollectSummary:
     """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
 
     Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
-    once the episode ran) are attached before the episode's rows are written.
+    once the episode ran) are attached before the episode's rows are written. The dataset's files are closed every
+    ``batch`` episodes, so a collection killed midway keeps every finished batch; ``resume`` skips the
+    (scenario, seed) pairs the dataset already holds and appends the rest.
     """
     from tqdm import tqdm
 
@@ -182,47 +197,53 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     from trisystem.dataset.columns import DatasetConfig
     from trisystem.dataset.writer import DatasetWriter
 
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    done = recorded_pairs(out) if resume else set()
+    plan = [(sc, seed) for sc in scenarios for seed in range(seed_start, seed_start + episodes)
+            if (sc, seed) not in done]
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
     episode_config = _episode_config(max_steps)
     config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
                            image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names))
     t0 = time.perf_counter()
-    success = 0
+    success = written_episodes = written_frames = 0
     try:
-        with DatasetWriter(out, config, append=append) as writer, \
-                tqdm(total=episodes * len(scenarios), desc="collect", unit="ep", disable=not progress,
-                     file=sys.stderr) as bar:
-            start_episodes, start_frames = writer.num_episodes, writer.num_frames
-            for scenario in scenarios:
-                for seed in range(seed_start, seed_start + episodes):
-                    writer.begin_episode()
+        with tqdm(total=len(plan), desc="collect", unit="ep", disable=not progress, file=sys.stderr) as bar:
+            for start in range(0, len(plan), batch):
+                with DatasetWriter(out, config, append=append or resume or start > 0) as writer:
+                    first_episodes, first_frames = writer.num_episodes, writer.num_frames
+                    for scenario, seed in plan[start:start + batch]:
+                        writer.begin_episode()
 
-                    def on_step(step, _w=writer) -> None:
-                        _w.add_frame(step.state, step.action, step.images, timestamp=step.timestamp,
-                                     subtask=step.subtask, fault=step.fault)
+                        def on_step(step, _w=writer) -> None:
+                            _w.add_frame(step.state, step.action, step.images, timestamp=step.timestamp,
+                                         subtask=step.subtask, fault=step.fault)
 
-                    result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
-                                                config=episode_config)
-                    # anomaly flags are known only once each segment ended
-                    writer.set_labels(result.subtasks, result.anomaly, result.faults)
-                    writer.end_episode(**episode_metadata(result, fault_rate, cups_right_only))
-                    success += int(result.success)
-                    bar.set_postfix_str(f"{scenario} ok {success}")
-                    bar.update()
-            written_episodes = writer.num_episodes - start_episodes
-            written_frames = writer.num_frames - start_frames
+                        result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
+                                                    config=episode_config)
+                        # anomaly flags are known only once each segment ended
+                        writer.set_labels(result.subtasks, result.anomaly, result.faults)
+                        writer.end_episode(**episode_metadata(result, fault_rate, cups_right_only))
+                        success += int(result.success)
+                        bar.set_postfix_str(f"{scenario} {seed} ok {success}")
+                        bar.update()
+                    written_episodes += writer.num_episodes - first_episodes
+                    written_frames += writer.num_frames - first_frames
     finally:
         env.close()
     return CollectSummary(out=out, episodes=written_episodes, frames=written_frames, success=success,
-                          seconds=time.perf_counter() - t0)
+                          seconds=time.perf_counter() - t0, skipped=len(done))
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     summary = collect(args.out, scenarios_of(args.scenario), args.episodes, args.seed_start, args.faults,
-                      args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress)
+                      args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress,
+                      resume=args.resume, batch=args.batch)
     rate = summary.episodes / summary.seconds * 60 if summary.seconds else 0.0
-    print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes) "
+    skipped = f", {summary.skipped} already there" if summary.skipped else ""
+    print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes{skipped}) "
           f"to {summary.out} in {summary.seconds:.1f} s ({rate:.2f} episodes/min)")
     return 0
 
@@ -277,6 +298,10 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--cups-right-only", action="store_true",
                    help="lay cups out only on the right (the paper's training restriction; left_cup stays OOD)")
     p.add_argument("--append", action="store_true", help="add episodes to an existing dataset in DIR")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the (scenario, seed) pairs DIR already holds and append the rest")
+    p.add_argument("--batch", type=_positive_int, default=10, metavar="N",
+                   help="close the dataset's files every N episodes (what a killed collection keeps)")
     p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",

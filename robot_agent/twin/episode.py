@@ -59,6 +59,8 @@ class Segment:
     subtask_index: int
     outcome: str
     fault: str = NO_FAULT
+    arm: str = ""  # the arm that served the attempt
+    explicit: str = ""  # the attempt in the arm-explicit phrasing (side and arm), for the Table-2 ablation
 
     @property
     def anomaly(self) -> bool:
@@ -95,8 +97,9 @@ class EpisodeConfig:
 class _Attempt:
     """Book-keeping of the segment in progress."""
 
-    def __init__(self, subtask: str, index: int, start: int, fault: str) -> None:
+    def __init__(self, subtask: str, index: int, start: int, fault: str, arm: str, explicit: str) -> None:
         self.subtask, self.index, self.start, self.fault = subtask, index, start, fault
+        self.arm, self.explicit = arm, explicit
         self.fault_active = False  # the fault is being applied now
         self.anomaly_at: int | None = None  # frame at which the segment must end as an anomaly
         self.hesitation_left = 0
@@ -135,7 +138,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         nonlocal attempt
         assert attempt is not None
         segments.append(Segment(attempt.start, frame, attempt.subtask, attempt.index, outcome,
-                                attempt.fault if attempt.fault else NO_FAULT))
+                                attempt.fault if attempt.fault else NO_FAULT, attempt.arm, attempt.explicit))
         attempt = None
 
     while frame < cfg.max_steps:
@@ -149,7 +152,10 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             held = not vocab.base_of(subtask).recovery
             fault = draw_fault(faults, rng, grasp_possible=held)
             attempted.add(base)
-        attempt = _Attempt(subtask, all_texts.index(subtask), frame, fault)
+        base_sub = vocab.base_of(subtask)
+        arm = task.subtask_arm(vocab.get(subtask), truth, env.state())
+        attempt = _Attempt(subtask, all_texts.index(subtask), frame, fault, arm,
+                           task.explicit_phrasing(vocab, base_sub, truth, arm))
         if fault == "hesitation":
             lo, hi = faults.hesitation_frames if faults else (10, 30)
             attempt.hesitation_at = frame + int(rng.integers(5, 60))

@@ -31,7 +31,7 @@ from trisystem.vocabulary import Subtask, Vocabulary
 
 __all__ = ["SCENARIOS", "FALLEN_TILT", "UPRIGHT_TILT", "annotate", "fallen_objects", "next_subtask",
            "subtask_progress", "subtask_succeeded", "task_succeeded", "goal_checks", "tilt_of", "choose_arm",
-           "cup_roles"]
+           "cup_roles", "explicit_phrasing", "subtask_arm"]
 
 FALLEN_TILT = math.radians(60)  # beyond this an object counts as fallen
 UPRIGHT_TILT = math.radians(20)  # within this an object counts as standing (placement success)
@@ -178,8 +178,9 @@ def subtask_arm(sub: Subtask, truth: PrivilegedTruth, state: np.ndarray | None =
     return choose_arm([_pos(truth, sub.object), _pos(truth, target)])
 
 
-def _arm_explicit(v: Vocabulary, base: Subtask, truth: PrivilegedTruth) -> str:
-    arm = subtask_arm(base, truth)
+def explicit_phrasing(v: Vocabulary, base: Subtask, truth: PrivilegedTruth, arm: str | None = None) -> str:
+    """The arm-explicit phrasing of ``base`` (side and arm) for ``arm``, by default the arm that would serve it."""
+    arm = arm or subtask_arm(base, truth)
     side = None
     if base.object == "cup" and not base.recovery:
         moved, other = cup_roles(truth, arm=arm)
@@ -205,7 +206,7 @@ def next_subtask(truth: PrivilegedTruth, memory: str = "", vocab: Vocabulary | N
         chosen = next((s for s in v.subtasks if not s.recovery and not done[s.object]), None)
         if chosen is None:
             return v.terminal
-    return _arm_explicit(v, chosen, truth) if arm_explicit else chosen.text
+    return explicit_phrasing(v, chosen, truth) if arm_explicit else chosen.text
 
 
 def annotate(truth: PrivilegedTruth, vocab: Vocabulary | None = None) -> PrivilegedTruth:

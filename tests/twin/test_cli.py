@@ -99,3 +99,22 @@ def test_relative_paths_go_under_trisystem_home(monkeypatch, tmp_path):
     assert twin_cli.home_path("/abs/x.json") == twin_cli.Path("/abs/x.json")
     monkeypatch.delenv("TRISYSTEM_HOME")
     assert twin_cli.home_path("data/twin") == twin_cli.Path("data/twin")
+
+
+def test_collect_resumes_and_records_each_attempts_arm(tmp_path):
+    """A second run with --resume records only the missing (scenario, seed) pairs; every attempt names its arm and
+    its arm-explicit phrasing."""
+    from trisystem import vocabulary
+    from trisystem.dataset.reader import LeRobotDataset
+
+    out = tmp_path / "ds"
+    base = ["twin", "collect", "--scenario", "ordered", "--max-steps", "15", "--out", str(out), "--no-progress"]
+    assert main(base + ["--episodes", "2", "--batch", "1"]) == 0
+    assert main(base + ["--episodes", "3", "--resume"]) == 0
+    ds = LeRobotDataset(out)
+    assert [m["seed"] for m in ds.episodes] == [0, 1, 2]
+    vocab = vocabulary.load()
+    for m in ds.episodes:
+        for arm, explicit, text in zip(m["segments/arm"], m["segments/subtask_explicit"], m["segments/subtask"],
+                                       strict=True):
+            assert vocab.get(explicit).arm == arm and vocab.base_of(explicit).text == vocab.base_of(text).text
