@@ -457,6 +457,8 @@ class Session:
                 if img.camera == HEAD_CAMERA:
                     with contextlib.suppress(codec.CodecError):  # a bad frame costs the video one frame
                         self.recorder.frame(self._t(), codec.image_from_proto(img))
+        if obs.HasField("privileged") and (change := self.tally.twin_change(obs.privileged)):
+            self._event("twin", **change)  # for the evaluator, never for a decision
         self._notify()
 
     def _on_report(self, report: agent_pb2.AgentReport) -> None:

@@ -28,6 +28,16 @@ class EpisodeTally:
     critic_evaluations: int = 0
     verdicts_dropped: int = 0
     degraded: list[dict[str, Any]] = field(default_factory=list)
+    twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool] | None = None
+
+    def twin_change(self, truth: common_pb2.PrivilegedTruth) -> dict[str, Any] | None:
+        """The twin's own account when it changed since the last observation (goals met, objects fallen, task
+        success), as a ``twin`` trace record's fields; None when nothing changed."""
+        seen = (tuple(truth.completed_subtasks), tuple(truth.fallen_objects), bool(truth.task_success))
+        if seen == self.twin_seen:
+            return None
+        self.twin_seen = seen
+        return {"completed": list(seen[0]), "fallen": list(seen[1]), "success": seen[2], "sim_time": truth.sim_time}
 
     def summary(self, status: TaskStatus, link: RobotLink, scheduler: Scheduler, epoch: int,
                 ended_at: float | None) -> dict[str, Any]:

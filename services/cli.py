@@ -1,6 +1,8 @@
-"""``trisystem serve {brain,cerebellum,critic}``: run one model server in the foreground until SIGTERM/SIGINT.
+"""``trisystem serve {brain,cerebellum,critic}``: run one model server in the foreground until SIGTERM/SIGINT;
+``trisystem serve openpi-compat``: a flow checkpoint behind openpi's websocket protocol.
 
     trisystem serve critic --backend oracle --port 8713 --option task=arrange_tableware
+    trisystem serve openpi-compat --checkpoint models/cerebellum/flow --port 8000
 """
 
 from __future__ import annotations
@@ -46,6 +48,13 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                        help="backend option, repeatable (e.g. arm_explicit=true, checkpoint=DIR)")
         p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
         p.set_defaults(func=_serve)
+    p = sub.add_parser("openpi-compat", help="serve a flow checkpoint over openpi's websocket protocol",
+                       description="Serve a flow checkpoint to openpi clients until SIGTERM or SIGINT.")
+    p.add_argument("--checkpoint", required=True, help="a flow checkpoint directory (trisystem cerebellum train)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=_serve_openpi)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -68,3 +77,30 @@ def _serve(args: argparse.Namespace) -> int:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+def _serve_openpi(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+    from pathlib import Path
+
+    import torch
+
+    from services.cerebellum.openpi_compat import serve
+
+    logging.basicConfig(level="INFO", stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(args.threads)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        await serve(Path(args.checkpoint), args.host, args.port, stop=stop)
+
+    try:
+        asyncio.run(main())
+    except (ValueError, OSError) as e:
+        print(f"trisystem serve openpi-compat: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -20,6 +20,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "orchestrator": ("orchestrator.cli", "run the orchestrator service (agent link, scheduling, panel)"),
     "agent": ("robot_agent.cli", "run the robot agent (twin or hardware)"),
     "critic": ("services.critic.cli", "train, evaluate and calibrate the Critic"),
+    "cerebellum": ("trisystem.evaluation.cerebellum", "train, evaluate in closed loop, export the learned Cerebellum"),
     "annotate": ("annotation.cli", "automated subtask annotation: train retrieval, annotate, evaluate"),
     "bench": ("trisystem.bench", "run the benchmarks and write their figures"),
 }

@@ -30,6 +30,7 @@ from trisystem import defaults
 
 REPO = Path(__file__).resolve().parent.parent
 LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
+LEARNED_CEREBELLUM = REPO / "models" / "cerebellum" / "flow"
 TOKEN_ENV = "TRISYSTEM_TOKEN"
 HOME_ENV = "TRISYSTEM_HOME"
 
@@ -54,8 +55,12 @@ class StackConfig:
     cerebellum_port: int = defaults.CEREBELLUM_PORT
     critic_port: int = defaults.CRITIC_PORT
     brain_backend: str = "oracle"
-    cerebellum_backend: str = "scripted"
+    cerebellum_backend: str | None = None  # None: the learned flow policy if its checkpoint exists, else scripted
     critic_backend: str | None = None  # None: the learned critic if its checkpoint exists, else the oracle
+    # ``key=value`` options of each model server's backend (``trisystem serve ... --option``)
+    brain_options: tuple[str, ...] = ()
+    cerebellum_options: tuple[str, ...] = ()
+    critic_options: tuple[str, ...] = ()
     robot: str = "twin"
     robot_id: str = defaults.ROBOT_ID
     home: Path = field(default_factory=home_dir)
@@ -68,14 +73,26 @@ class StackConfig:
     def critic(self) -> tuple[str, list[str]]:
         """The Critic backend and its options: ``florence2`` on ``models/critic/tiny`` when present."""
         if self.critic_backend is not None:
-            return self.critic_backend, []
+            return self.critic_backend, _options(self.critic_options)
         if LEARNED_CRITIC.is_dir():
-            return "florence2", ["--option", f"checkpoint={LEARNED_CRITIC}"]
-        return "oracle", []
+            return "florence2", _options((f"checkpoint={LEARNED_CRITIC}", *self.critic_options))
+        return "oracle", _options(self.critic_options)
+
+    def cerebellum(self) -> tuple[str, list[str]]:
+        """The Cerebellum backend and its options: ``flow`` on ``models/cerebellum/flow`` when present."""
+        if self.cerebellum_backend is not None:
+            return self.cerebellum_backend, _options(self.cerebellum_options)
+        if LEARNED_CEREBELLUM.is_dir():
+            return "flow", _options((f"checkpoint={LEARNED_CEREBELLUM}", *self.cerebellum_options))
+        return "scripted", _options(self.cerebellum_options)
 
     @property
     def http_url(self) -> str:
         return f"http://{self.host}:{self.http_port}"
+
+
+def _options(pairs: tuple[str, ...]) -> list[str]:
+    return [arg for pair in pairs for arg in ("--option", pair)]
 
 
 @dataclass
@@ -182,6 +199,7 @@ class Stack:
         c = self.config
         cli = [sys.executable, "-m", "trisystem.cli"]
         critic, critic_options = c.critic()
+        cerebellum, cerebellum_options = c.cerebellum()
 
         def server(name: str, backend: str, port: int, extra: list[str]) -> Child:
             address = f"{c.host}:{port}"
@@ -194,8 +212,8 @@ class Stack:
         if c.agent_log is not None:
             agent += ["--log", str(c.agent_log)]
         children = [
-            server("brain", c.brain_backend, c.brain_port, []),
-            server("cerebellum", c.cerebellum_backend, c.cerebellum_port, []),
+            server("brain", c.brain_backend, c.brain_port, _options(c.brain_options)),
+            server("cerebellum", cerebellum, c.cerebellum_port, cerebellum_options),
             server("critic", critic, c.critic_port, critic_options),
             Child("orchestrator", [*cli, "orchestrator", "--host", c.host, "--http-port", str(c.http_port),
                                    "--link-port", str(c.link_port), "--brain", f"{c.host}:{c.brain_port}",

@@ -145,7 +145,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--critic-backend", default=None,
                         help="Critic backend (default: florence2 on models/critic/tiny if present, else oracle)")
     parser.add_argument("--brain-backend", default="oracle")
-    parser.add_argument("--cerebellum-backend", default="scripted")
+    parser.add_argument("--cerebellum-backend", default=None,
+                        help="Cerebellum backend (default: flow on models/cerebellum/flow if present, else scripted)")
     parser.add_argument("--robot-id", default=defaults.ROBOT_ID)
     parser.add_argument("--http-port", type=int, default=defaults.HTTP_PORT,
                         help="orchestrator panel, REST API, /metrics")
@@ -194,8 +195,8 @@ def _up(args: argparse.Namespace) -> int:
     try:
         stack.start()
         took = stack.wait_ready(progress=_say)
-        critic, _ = config.critic()
-        _say(f"all five processes ready in {took:.1f} s (critic backend: {critic})")
+        _say(f"all five processes ready in {took:.1f} s (brain: {config.brain_backend}, cerebellum: "
+             f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
         for ch in stack.children:
             _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
         _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
@@ -224,6 +225,9 @@ def _interrupt(signum: int, frame: object) -> None:
 def _run(args: argparse.Namespace) -> int:
     config = _config(args)
     signal.signal(signal.SIGTERM, _interrupt)
+    if not orchestrator_up(config):
+        _say(f"backends: brain {config.brain_backend}, cerebellum {config.cerebellum()[0]}, "
+             f"critic {config.critic()[0]}")
     try:
         result = run_episode(config, scenario=args.scenario, mode=args.mode, seed=args.seed,
                              time_limit_s=args.time_limit, progress=_say)

@@ -79,6 +79,11 @@ def parse_options(cls: type[BackendOptions], raw: Mapping[str, str], backend: st
     return cls(**{k: _convert(k, v, hints[k]) for k, v in raw.items()})
 
 
+class BackendUnavailable(RuntimeError):
+    """What a backend raises when something it depends on is down or too slow (a remote policy server): the
+    client gets UNAVAILABLE, which it retries, not INTERNAL."""
+
+
 class Backend(abc.ABC):
     """A model behind one of the three servers, configured by its typed ``Options``."""
 

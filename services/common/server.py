@@ -28,7 +28,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 import trisystem
-from services.common.backend import Backend, Card, load_backend
+from services.common.backend import Backend, BackendUnavailable, Card, load_backend
 from services.common.executor import WorkerThread
 from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
@@ -133,6 +133,7 @@ class ModelServer:
         self.metrics_port: int | None = None
         self.load_error: BaseException | None = None
         self.load_seconds: float | None = None
+        self.servicer: Any = None  # made by start()
         self._card: Card | None = None
         self._vocab: Vocabulary | None = None
         self._ready = False
@@ -181,7 +182,8 @@ class ModelServer:
             ("grpc.max_send_message_length", cfg.max_message_bytes),
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
         ])
-        self.service.add_servicer(self.service.make_servicer(self), server)
+        self.servicer = self.service.make_servicer(self)
+        self.service.add_servicer(self.servicer, server)
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         for name in (health.OVERALL_HEALTH, self.service.grpc_name):
             await self._health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -272,6 +274,8 @@ class ModelServer:
                               "deadline passed while queued behind another model call")
         except ValueError as e:
             await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        except BackendUnavailable as e:
+            await self._abort(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
         except asyncio.CancelledError:
             self.metrics.count(method, grpc.StatusCode.CANCELLED.name)
             raise

@@ -59,21 +59,16 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    import torch
-
-    from services.common.learned.checkpoint import WEIGHTS_FILE
-    from services.common.learned.export import export, update_manifest
+    from services.common.learned import export
     from services.critic.learned.model import EXPORT_FILES
 
-    sha = export(Path(args.checkpoint), Path(args.out), EXPORT_FILES, getattr(torch, args.dtype))
-    print(json.dumps({"out": args.out, "sha256": sha}))
-    if args.manifest:
-        fields = {k: v for k, v in (("what", args.what), ("how_made", args.how_made)) if v}
-        if args.metrics:
-            fields["metrics"] = json.loads(Path(args.metrics).read_text())
-        entry = update_manifest(Path(args.out) / WEIGHTS_FILE, fields, Path(args.manifest))
-        print(f"manifest {args.manifest}: entry {entry['file']} written")
-    return 0
+    return export.command(args, EXPORT_FILES, export.florence2_weights)
+
+
+def _export_arguments(p: argparse.ArgumentParser) -> None:
+    from services.common.learned.export import add_arguments
+
+    add_arguments(p)
 
 
 def register(parser: argparse.ArgumentParser, name: str) -> None:
@@ -126,12 +121,5 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     c.set_defaults(func=_calibrate)
 
     x = sub.add_parser("export", help="copy a trained checkpoint for shipping (half-precision weights, no state)")
-    x.add_argument("--checkpoint", required=True)
-    x.add_argument("--out", required=True)
-    x.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
-    x.add_argument("--manifest", default="", help="write the checkpoint's entry (sha256, and the fields below) into "
-                   "this manifest, e.g. models/MANIFEST.json")
-    x.add_argument("--what", default="", help="manifest: what the model is")
-    x.add_argument("--how-made", default="", help="manifest: the commands that made it")
-    x.add_argument("--metrics", default="", help="manifest: a JSON file of its figures")
+    _export_arguments(x)
     x.set_defaults(func=_export)

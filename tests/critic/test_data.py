@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from services.common.learned.training import split_episodes
 from services.critic.learned import data as D
 from tests.critic.conftest import ACCIDENT_AT, ACCIDENT_END
 from trisystem.dataset.reader import open_dataset
@@ -13,7 +14,7 @@ def test_labels_of_a_recorded_dataset(synthetic_dataset):
     assert [len(s) for s in segs.values()] == [3, 4, 3, 3]
     bad = segs[1][1]
     assert (bad.start, bad.end, bad.onset) == (30, 30 + ACCIDENT_END, 30 + ACCIDENT_AT)  # the drop pins the onset
-    train, val = D.split_episodes(ds.num_episodes, 0.25, seed=0)
+    train, val = split_episodes(ds.num_episodes, 0.25, seed=0)
     assert len(val) == 1 and sorted(train + val) == [0, 1, 2, 3]
     lmax = D.corpus_lmax(ds, [0, 1, 2, 3], "gt", D.DEFAULT_LABELS)
     assert lmax["pick and place the large bowl"] == 30.0

@@ -4,9 +4,10 @@ how it was made, its metrics)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,15 +15,27 @@ import torch
 
 from services.common.learned import checkpoint, florence2
 
+WeightsWriter = Callable[[Path, Path], None]  # (trained checkpoint, shipped one): writes the weights it ships
+
 MANIFEST = Path(__file__).resolve().parents[3] / "models" / "MANIFEST.json"
 
 
-def export(src: Path | str, dst: Path | str, records: Sequence[str], dtype: torch.dtype = torch.float16) -> str:
-    """Copy the trained checkpoint ``src`` to ``dst`` with weights in ``dtype`` and the JSON ``records`` that exist
-    beside them. Returns the weights' SHA-256."""
+def florence2_weights(dtype: torch.dtype = torch.float16) -> WeightsWriter:
+    """A Florence-2 checkpoint's weights in ``dtype``, with its tokenizer and config."""
+
+    def write(src: Path, dst: Path) -> None:
+        model, tok = florence2.load_trained(src)
+        checkpoint.save_weights_as(model, tok, dst, dtype)
+
+    return write
+
+
+def export(src: Path | str, dst: Path | str, records: Sequence[str], write_weights: WeightsWriter) -> str:
+    """Copy the trained checkpoint ``src`` to ``dst``: the weights as ``write_weights`` writes them and the JSON
+    ``records`` that exist beside them. Returns the weights' SHA-256."""
     src, dst = Path(src), Path(dst)
-    model, tok = florence2.load_trained(src)
-    checkpoint.save_weights_as(model, tok, dst, dtype)
+    dst.mkdir(parents=True, exist_ok=True)
+    write_weights(src, dst)
     for name in records:
         if (src / name).exists():
             shutil.copyfile(src / name, dst / name)
@@ -46,3 +59,28 @@ def update_manifest(weights: Path, fields: dict[str, Any], manifest: Path = MANI
     entry["sha256"] = checkpoint.file_sha256(weights)
     manifest.write_text(json.dumps(doc, indent=2) + "\n")
     return entry
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of a ``... export`` command."""
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    p.add_argument("--manifest", default="", help="write the checkpoint's entry (sha256, and the fields below) into "
+                   "this manifest, e.g. models/MANIFEST.json")
+    p.add_argument("--what", default="", help="manifest: what the model is")
+    p.add_argument("--how-made", default="", help="manifest: the commands that made it")
+    p.add_argument("--metrics", default="", help="manifest: a JSON file of its figures")
+
+
+def command(args: argparse.Namespace, records: Sequence[str], writer: Callable[[torch.dtype], WeightsWriter]) -> int:
+    """Run a ``... export`` command: export, print the sha256, write the manifest entry if asked."""
+    sha = export(Path(args.checkpoint), Path(args.out), records, writer(getattr(torch, args.dtype)))
+    print(json.dumps({"out": args.out, "sha256": sha}))
+    if args.manifest:
+        fields: dict[str, Any] = {k: v for k, v in (("what", args.what), ("how_made", args.how_made)) if v}
+        if args.metrics:
+            fields["metrics"] = json.loads(Path(args.metrics).read_text())
+        entry = update_manifest(Path(args.out) / checkpoint.WEIGHTS_FILE, fields, Path(args.manifest))
+        print(f"manifest {args.manifest}: entry {entry['file']} written")
+    return 0

@@ -10,7 +10,7 @@ learned 2-D position embedding tells the views apart). ``weights_dir`` names a l
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,38 +25,27 @@ from transformers import (
     PreTrainedTokenizerBase,
 )
 
+from services.common.learned.tiles import ViewSpec
 from services.common.learned.tokenizer import image_token_id
-from trisystem.views import CAMERAS, Box, check_box, tile_views
+from trisystem.views import CAMERAS, check_box
 
 IMAGE_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)  # Florence-2's (ImageNet) normalization
 IMAGE_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
-@dataclass(frozen=True)
-class ModelRecipe:
+@dataclass(frozen=True, kw_only=True)
+class ModelRecipe(ViewSpec):
     """The views and sizes of a Florence-2 model (a learned backend's recipe adds its training defaults)."""
 
     name: str
-    view_size: int
     vision: dict[str, Any]
     text: dict[str, Any]
-    cameras: tuple[str, ...] = CAMERAS
-    crops: dict[str, Box] = field(default_factory=dict)  # per camera, kept before resizing (trisystem.views)
     tie_embeddings: bool = True
     # std of the language model's initial weights when built from scratch; None keeps transformers' 0.02. A 2-layer
     # BART at 0.02 sits for hundreds of steps on a plateau where cross-attention ignores the image tokens (measured
     # on the Critic's overfit test: still at chance after 200 steps; with 0.08 and untied embeddings it fits in 40).
     text_init_std: float | None = None
     weights_dir: str = ""  # a local directory with real Florence-2 weights (config.json + safetensors)
-
-    @property
-    def image_shape(self) -> tuple[int, int]:
-        """(height, width) of the tiled input image."""
-        return self.view_size, self.view_size * len(self.cameras)
-
-    def tile(self, images: dict[str, np.ndarray]) -> np.ndarray:
-        """The camera frames cropped, resized and tiled into one uint8 RGB image of ``image_shape``."""
-        return tile_views(images, self.cameras, self.view_size, self.crops)
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

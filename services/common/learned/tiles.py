@@ -7,15 +7,35 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from services.common.learned.florence2 import ModelRecipe
 from trisystem.dataset.reader import DatasetUnion
+from trisystem.views import CAMERAS, Box, tile_views
 
 
-def episode_tiles(ds: DatasetUnion, index: int, recipe: ModelRecipe) -> Iterator[np.ndarray]:
+@dataclass(frozen=True)
+class ViewSpec:
+    """How a model sees the cameras: each one cropped (``crops``, kept before resizing), resized to ``view_size``²
+    and tiled side by side in ``cameras`` order into one uint8 RGB image of ``image_shape``."""
+
+    view_size: int = 64
+    cameras: tuple[str, ...] = CAMERAS
+    crops: dict[str, Box] = field(default_factory=dict)
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(height, width) of the tiled input image."""
+        return self.view_size, self.view_size * len(self.cameras)
+
+    def tile(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """The camera frames cropped, resized and tiled into one uint8 RGB image of ``image_shape``."""
+        return tile_views(images, self.cameras, self.view_size, self.crops)
+
+
+def episode_tiles(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[np.ndarray]:
     """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
     missing = [c for c in recipe.cameras if c not in ds.cameras]
     if missing:
@@ -25,7 +45,7 @@ def episode_tiles(ds: DatasetUnion, index: int, recipe: ModelRecipe) -> Iterator
         yield recipe.tile(dict(zip(recipe.cameras, views, strict=True)))
 
 
-def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: ModelRecipe, cache_dir: Path,
+def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: ViewSpec, cache_dir: Path,
                  progress: bool = True) -> np.ndarray:
     """The tiles of ``frames`` ((episode, frame) pairs, sorted) as a read-only memory map, row i for frames[i].
 

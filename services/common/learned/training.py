@@ -54,6 +54,16 @@ def lr_factor(cfg: OptimConfig, total: int) -> Callable[[int], float]:
 
     return f
 
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """A seeded train/validation split of episode indices (at least one validation episode when n > 1)."""
+    if n < 1:
+        raise ValueError("dataset has no episodes")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(n).tolist()
+    n_val = 0 if n == 1 or val_fraction == 0 else max(1, round(n * val_fraction))
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
 
 def will_resume(out: Path, resume: bool) -> bool:
     """Whether a run asked to resume finds a state to resume from (else it starts afresh)."""

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.learned.florence2 import ModelRecipe
-from services.common.learned.tiles import cached_tiles
+from services.common.learned.tiles import ViewSpec, cached_tiles
 from services.critic.learned.labels import (
     DEFAULT_LABELS,
     LabelConfig,
@@ -135,16 +134,6 @@ def completed_segments(el: EpisodeLabels) -> list[Segment]:
     return _completed(el.segments, el.meta)
 
 
-def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """A seeded train/validation split of episode indices (at least one validation episode when n > 1)."""
-    if n < 1:
-        raise ValueError("dataset has no episodes")
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    order = np.random.default_rng(seed).permutation(n).tolist()
-    n_val = 0 if n == 1 or val_fraction == 0 else max(1, round(n * val_fraction))
-    return sorted(order[n_val:]), sorted(order[:n_val])
-
 
 def corpus_lmax(ds: DatasetUnion, train: Sequence[int], source: str, config: LabelConfig) -> dict[str, float]:
     """L_max^g over the training episodes."""
@@ -216,7 +205,7 @@ def select_frames(labels: Sequence[EpisodeLabels], stride: int, other_stride: in
     return out
 
 
-def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, recipe: ModelRecipe,
+def build_frame_set(ds: DatasetUnion, labels: Sequence[EpisodeLabels], stride: int, recipe: ViewSpec,
                     cache_dir: Path, progress: bool = True, other_stride: int = 0) -> FrameSet:
     """Decode, tile and cache the selected frames (reusing a cache made from the same inputs)."""
     picks = select_frames(labels, stride, other_stride)

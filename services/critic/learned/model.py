@@ -50,7 +50,7 @@ class TrainConfig(OptimConfig):
     other_stride: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Recipe(ModelRecipe):
     """Everything that defines a Critic model: the toolkit's views and sizes, and the Critic's training defaults."""
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, will_resume
+from services.common.learned.training import Loop, split_episodes, will_resume
 from services.critic.learned import data as D
 from services.critic.learned import model as M
 from services.critic.learned.decoding import DecodeConfig, predict
@@ -121,7 +121,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     torch.manual_seed(args.seed)
     out = args.out
     ds = open_dataset(args.data)
-    train_eps, val_eps = D.split_episodes(ds.num_episodes, args.val_fraction, args.seed)
+    train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
     lmax = D.corpus_lmax(ds, train_eps, args.source, args.labels)
     segs = D.episode_segments(ds, args.source, args.labels)
     labels = D.label_episodes(ds, segs, lmax, args.labels)

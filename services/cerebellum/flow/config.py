@@ -1,0 +1,83 @@
+"""What defines a flow policy: how it sees (views), its sizes, its chunk and sampling, what it trains on."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.common.learned.tiles import ViewSpec
+from services.common.learned.training import OptimConfig
+from trisystem.views import TABLE_CROPS, check_box
+
+PHRASINGS = ("plain", "arm_explicit", "instruction")
+
+
+@dataclass(frozen=True)
+class FlowTrainConfig(OptimConfig):
+    """The toolkit's optimizer and schedule, and which demonstration frames become samples."""
+
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    epochs: int = 6
+    batch_size: int = 64
+    frame_stride: int = 2  # every n-th frame starts a sample (neighbours are near duplicates)
+    source: str = "auto"  # subtask labels: "auto" (the annotation pipeline, the paper's) or "gt" (the twin's truth)
+    # the prompt: the subtask as labelled ("plain"), its arm-explicit phrasing, or the global instruction (Single)
+    phrasing: str = "plain"
+    left_arm_bowls: bool = True  # False: leave out the bowl attempts the left arm served (Table 2)
+    augment: bool = True
+
+    def __post_init__(self) -> None:
+        if self.phrasing not in PHRASINGS:
+            raise ValueError(f"phrasing must be one of {PHRASINGS}, got {self.phrasing!r}")
+        if self.source not in ("auto", "gt"):
+            raise ValueError(f"source must be 'auto' or 'gt', got {self.source!r}")
+        if self.frame_stride < 1:
+            raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride}")
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """The policy: ``views`` of the cameras, a conv encoder per view (shared weights) with spatial-softmax
+    keypoints, the 14-D state, the subtask's sentence embedding, and an MLP velocity field over an
+    ``horizon`` x ``action_dim`` chunk integrated in ``steps`` Euler steps."""
+
+    name: str = "small"
+    views: ViewSpec = field(default_factory=lambda: ViewSpec(view_size=64, crops=dict(TABLE_CROPS)))
+    channels: tuple[int, ...] = (32, 64, 64)  # conv stages (stride 2, 2, 1), then ``keypoints`` maps
+    keypoints: int = 32
+    hidden: int = 256
+    blocks: int = 3
+    horizon: int = 20
+    steps: int = 10
+    state_dim: int = 14
+    action_dim: int = 14
+    train: FlowTrainConfig = field(default_factory=FlowTrainConfig)
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.steps < 1:
+            raise ValueError(f"horizon and steps must be >= 1, got {self.horizon} and {self.steps}")
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_json(raw: dict[str, Any]) -> FlowConfig:
+        raw = dict(raw)
+        v = dict(raw["views"])
+        raw["views"] = ViewSpec(view_size=v["view_size"], cameras=tuple(v["cameras"]),
+                                crops={c: check_box(b) for c, b in v.get("crops", {}).items()})
+        raw["channels"] = tuple(raw["channels"])
+        raw["train"] = FlowTrainConfig(**raw["train"])
+        return FlowConfig(**raw)
+
+
+RECIPES: dict[str, FlowConfig] = {"small": FlowConfig()}
+
+
+def get_config(name: str, **overrides: Any) -> FlowConfig:
+    """A recipe by name with top-level fields replaced."""
+    if name not in RECIPES:
+        raise ValueError(f"unknown flow recipe {name!r}; available: {sorted(RECIPES)}")
+    return dataclasses.replace(RECIPES[name], **overrides)

@@ -1,0 +1,109 @@
+"""Training samples of the flow policy from recorded demonstrations (``trisystem.dataset``).
+
+A sample is a frame t of an episode: its tiled views, its state, its prompt and the demonstrated chunk
+actions[t : t + H] (held at the last action past the episode's end, where the robot stays). Frames are left out
+where the demonstration is not one to imitate: attempts flagged as accidents (``anomaly_gt``) and frames of an
+injected fault (a missed grasp, a drop, a hesitation, jitter); with ``left_arm_bowls`` off, also the bowl attempts
+the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the frame's subtask label
+(``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as recorded for that
+attempt, or the global instruction (the Single baseline).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.cerebellum.flow.config import FlowConfig
+from services.common.learned.tiles import cached_tiles
+from trisystem import vocabulary
+from trisystem.dataset.reader import DatasetUnion, Episode
+
+FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter"})  # injected: their actions are not the skill
+
+
+@dataclass
+class Samples:
+    """Samples ready for training: tiled views (memory-mapped, one per sample) and their inputs and targets."""
+
+    tiles: np.ndarray  # (N, V, n*V, 3) uint8
+    episode: np.ndarray  # (N,) int
+    frame: np.ndarray  # (N,) int
+    prompt: list[str]
+    state: np.ndarray  # (N, S) float32
+    chunk: np.ndarray  # (N, H, A) float32, absolute joint targets
+
+    def __len__(self) -> int:
+        return len(self.prompt)
+
+
+def _attempt_of(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame: the recorded attempt's arm and arm-explicit phrasing ("" outside an attempt, or where the
+    recording predates them)."""
+    meta = ep.meta
+    starts, ends = meta.get("segments/start") or [], meta.get("segments/end") or []
+    arms = meta.get("segments/arm") or [""] * len(starts)
+    phrasings = meta.get("segments/subtask_explicit") or [""] * len(starts)
+    arm, explicit = np.full(ep.length, "", dtype=object), np.full(ep.length, "", dtype=object)
+    for s, e, a, x in zip(starts, ends, arms, phrasings, strict=True):
+        arm[s:e], explicit[s:e] = a, x
+    return arm, explicit
+
+
+def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
+    """The prompt of every frame of ``ep`` that is a sample, "" for the frames left out."""
+    tc = config.train
+    vocab = vocabulary.load()
+    labels = ep.subtask(tc.source)
+    arm, explicit = _attempt_of(ep)
+    out = np.full(ep.length, "", dtype=object)
+    for t in range(ep.length):
+        label = str(labels[t])
+        if not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY:
+            continue
+        base = vocab.base_of(label)
+        if not tc.left_arm_bowls and base.object.endswith("bowl") and arm[t] == "left":
+            continue
+        if tc.phrasing == "instruction":
+            out[t] = vocab.instruction
+        elif tc.phrasing == "arm_explicit":
+            # the recorded attempt's phrasing, where the label names the same subtask
+            if explicit[t] and vocab.base_of(str(explicit[t])).text == base.text:
+                out[t] = explicit[t]
+        else:
+            out[t] = label
+    return out
+
+
+def chunks_at(actions: np.ndarray, frames: np.ndarray, horizon: int) -> np.ndarray:
+    """actions[t : t + H] for each t in ``frames``, the last action repeated past the end: (N, H, A)."""
+    idx = np.minimum(frames[:, None] + np.arange(horizon)[None, :], len(actions) - 1)
+    return actions[idx].astype(np.float32)
+
+
+def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: FlowConfig, cache_dir: Path,
+                  progress: bool = True, stride: int | None = None) -> Samples:
+    """The samples of ``episodes`` (every ``stride``-th kept frame, default the recipe's), views decoded once and
+    cached."""
+    step = stride or config.train.frame_stride
+    picks: list[tuple[int, int]] = []
+    prompts: list[str] = []
+    states, chunks = [], []
+    for e in episodes:
+        ep = ds.episode(e)
+        p = frame_prompts(ep, config)
+        frames = np.array([t for t in range(0, ep.length, step) if p[t]], dtype=int)
+        if not len(frames):
+            continue
+        picks += [(e, int(t)) for t in frames]
+        prompts += [str(p[t]) for t in frames]
+        states.append(ep.state[frames].astype(np.float32))
+        chunks.append(chunks_at(ep.action, frames, config.horizon))
+    if not picks:
+        raise ValueError(f"no demonstration frames to train on in {ds.root} (labels {config.train.source!r})")
+    return Samples(tiles=cached_tiles(ds, picks, config.views, cache_dir, progress),
+                   episode=np.array([e for e, _ in picks]), frame=np.array([t for _, t in picks]), prompt=prompts,
+                   state=np.concatenate(states), chunk=np.concatenate(chunks))

@@ -1,0 +1,115 @@
+"""Training the flow policy on recorded demonstrations, on the toolkit's loop (validation every epoch, resume,
+``metrics.json``). Writes the checkpoint (``model.safetensors``, ``flow.json`` with the config, the normalizer,
+the prompts and the split) and the loop's ``train_state.pt`` to ``out``."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.cerebellum.flow import policy as P
+from services.cerebellum.flow.config import FlowConfig
+from services.cerebellum.flow.data import Samples, build_samples
+from services.cerebellum.flow.model import FlowPolicy
+from services.cerebellum.flow.processor import Normalizer, TextTable
+from services.common.learned.tiles import augment
+from services.common.learned.training import Loop, split_episodes, will_resume
+from trisystem.dataset.reader import open_dataset
+
+VAL_STRIDE = 10  # validation frames: every 10th kept frame of the held-out episodes
+
+
+@dataclass
+class TrainArgs:
+    """One training run."""
+
+    data: list[Path]
+    out: Path
+    config: FlowConfig
+    seed: int = 0
+    val_fraction: float = 0.1
+    resume: bool = False
+    threads: int = 2
+    cache_dir: Path | None = None
+    progress: bool = True
+    max_val: int = 512
+
+
+def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) -> dict[str, float]:
+    """Sampled chunks against the demonstrated ones on ``rows``: mean absolute joint error (rad; grippers in
+    their normalized opening) at the first step and over the chunk, and the flow loss."""
+    errs_first, errs_all, losses = [], [], []
+    g = torch.Generator().manual_seed(seed)
+    chunk = policy.config.horizon * policy.config.action_dim
+    for start in range(0, len(rows), 128):
+        r = rows[start:start + 128]
+        noise = torch.randn((len(r), chunk), generator=g)
+        pred = policy.predict(np.asarray(s.tiles[r]), s.state[r], [s.prompt[i] for i in r], noise)
+        err = np.abs(pred - s.chunk[r])
+        errs_first.append(err[:, 0].mean(1))
+        errs_all.append(err.mean((1, 2)))
+        with torch.no_grad():
+            cond = policy.net.condition(torch.from_numpy(np.asarray(s.tiles[r])),
+                                        torch.from_numpy(policy.normalizer.state(s.state[r])),
+                                        policy.texts([s.prompt[i] for i in r]))
+            target = torch.from_numpy(policy.normalizer.target(s.chunk[r], s.state[r]))
+            losses.append(float(policy.net.loss(cond, target, g)) * len(r))
+    return {"first_step_mae": float(np.concatenate(errs_first).mean()),
+            "chunk_mae": float(np.concatenate(errs_all).mean()), "flow_loss": float(sum(losses) / len(rows))}
+
+
+def train(args: TrainArgs) -> dict[str, Any]:
+    """Train (or resume) a flow policy; returns the final metrics (also written to ``out/metrics.json``)."""
+    torch.set_num_threads(args.threads)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    cfg, out = args.config, args.out
+    ds = open_dataset(args.data)
+    train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
+    cache = args.cache_dir or (out / "cache")
+    tr = build_samples(ds, train_eps, cfg, cache, args.progress)
+    va = build_samples(ds, val_eps, cfg, cache, args.progress, stride=VAL_STRIDE) if val_eps else None
+    if will_resume(out, args.resume):
+        policy = P.load(out)
+    else:
+        policy = P.Policy(cfg, FlowPolicy(cfg), Normalizer.fit(tr.state, tr.chunk), TextTable(sorted(set(tr.prompt))))
+    net, norm = policy.net, policy.normalizer
+    targets = torch.from_numpy(norm.target(tr.chunk, tr.state))
+    states = torch.from_numpy(norm.state(tr.state))
+    prompts = policy.texts(tr.prompt)
+    val_rows = None
+    if va is not None:
+        vr = np.arange(len(va))
+        val_rows = vr if len(vr) <= args.max_val else np.sort(
+            np.random.default_rng(args.seed).choice(vr, args.max_val, replace=False))
+
+    def batch_loss(rows: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        tiles = np.asarray(tr.tiles[rows])
+        if cfg.train.augment:
+            tiles = augment(tiles, rng)
+        cond = net.condition(torch.from_numpy(tiles), states[rows], prompts[rows])
+        return net.loss(cond, targets[rows])
+
+    meta = {"seed": args.seed, "data": [str(d) for d in args.data], "train_episodes": train_eps,
+            "val_episodes": val_eps}
+
+    def metrics(history: list[dict[str, Any]]) -> dict[str, Any]:
+        return {"recipe": cfg.name, "parameters": policy.num_parameters(), "seed": args.seed,
+                "train_samples": len(tr), "val_samples": len(va) if va is not None else 0,
+                "phrasing": cfg.train.phrasing, "source": cfg.train.source,
+                "left_arm_bowls": cfg.train.left_arm_bowls, "prompts": policy.texts.texts, "epochs": history,
+                "final": history[-1] if history else {}}
+
+    loop = Loop(out=out, optim=cfg.train, module=net, params=list(net.parameters()),
+                epoch_rows=np.arange(len(tr)), batch_loss=batch_loss,
+                save=lambda done: policy.save(out, {**meta, "epochs_done": done}), metrics=metrics,
+                validate=(lambda: chunk_errors(policy, va, val_rows, args.seed))
+                if va is not None and val_rows is not None else None,
+                seed=args.seed, resume=args.resume, progress=args.progress)
+    return loop.run()

@@ -1,0 +1,26 @@
+"""A small twin recording and a flow policy trained a few steps on it (real trainer, real checkpoint)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from trisystem import cli
+
+
+@pytest.fixture(scope="session")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("flow_data") / "ds"
+    assert cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "3", "--max-steps", "40",
+                     "--faults", "0.5", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def checkpoint(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("flow_ckpt") / "flow"
+    assert cli.main(["cerebellum", "train", "--data", str(recorded), "--out", str(out), "--source", "gt",
+                     "--epochs", "1", "--batch-size", "16", "--frame-stride", "3", "--horizon", "10",
+                     "--val-fraction", "0.34", "--threads", "1", "--quiet"]) == 0
+    return out

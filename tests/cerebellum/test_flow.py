@@ -1,0 +1,132 @@
+"""The flow Cerebellum: trained on a recorded dataset, served (batched), blind to privileged truth."""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from services.cerebellum.backend import BACKENDS, ActInput
+from services.cerebellum.flow import policy as P
+from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
+from services.cerebellum.flow.data import FAULTY, frame_prompts
+from services.common.backend import load_backend
+from services.common.testing import serve_in_thread
+from trisystem import vocabulary
+from trisystem.codec import chunk_from_proto, observation_to_proto
+from trisystem.dataset.reader import LeRobotDataset
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
+from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc, common_pb2
+from trisystem.views import CAMERAS
+
+VOCAB = vocabulary.load()
+G = VOCAB.subtasks[0].text
+
+
+def _obs(seed: int = 0, truth: PrivilegedTruth | None = None) -> RobotObservation:
+    rng = np.random.default_rng(seed)
+    return RobotObservation(images={c: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in CAMERAS},
+                            state=rng.normal(0, 0.1, 14).astype(np.float32), privileged=truth)
+
+
+def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint: Path) -> None:
+    metrics = json.loads((checkpoint / "metrics.json").read_text())
+    assert metrics["train_samples"] > 0 and metrics["final"]["epoch"] == 1
+    assert {"first_step_mae", "chunk_mae", "flow_loss"} <= set(metrics["final"]["val"])
+    assert (checkpoint / "trajectories.png").stat().st_size > 1000
+    meta = json.loads((checkpoint / "flow.json").read_text())
+    assert meta["val_episodes"] and set(meta["normalizer"]) == {"state_mean", "state_std", "action_mean",
+                                                                 "action_std"}
+
+
+def test_samples_leave_out_faulty_frames_and_follow_the_phrasing(recorded: Path) -> None:
+    kept_any = False
+    for ep in LeRobotDataset(recorded):
+        plain = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt")))
+        kept = plain != ""
+        kept_any |= bool(kept.any())
+        faulty = np.isin(ep.fault, sorted(FAULTY)) | ep.anomaly
+        assert not (kept & faulty).any()
+        single = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt", phrasing="instruction")))
+        assert set(single[single != ""]) <= {VOCAB.instruction} and (single != "").sum() == kept.sum()
+        explicit = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt", phrasing="arm_explicit")))
+        assert all(VOCAB.get(p).arm for p in explicit[explicit != ""])
+        no_left = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt", left_arm_bowls=False)))
+        m = ep.meta
+        for start, end, arm, text in zip(m["segments/start"], m["segments/end"], m["segments/arm"],
+                                         m["segments/subtask"], strict=True):
+            if arm == "left" and "bowl" in text:
+                assert not (no_left[start:end] != "").any()
+    assert kept_any
+
+
+def test_the_policy_reads_no_privileged_truth(checkpoint: Path) -> None:
+    """The same cameras and state give the same chunk with no privileged block, and with one whose poses lie."""
+    backend = load_backend(BACKENDS, "flow", {"checkpoint": str(checkpoint)})
+    backend.load()
+    assert backend.card().reads_privileged is False
+    lie = PrivilegedTruth("ordered", (ObjectPose("cup_a", (9.0, 9.0, 9.0), (1.0, 0.0, 0.0, 0.0)),),
+                          fallen_objects=("cup_a",), task_success=True)
+    chunks = [backend.act_batch([ActInput(_obs(0, truth), G, 10, seed=5)])[0] for truth in (None, lie)]
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+    other = backend.act_batch([ActInput(_obs(0), G, 10, seed=6)])[0]
+    assert not np.array_equal(chunks[0], other)  # the seed is the noise: a different request samples anew
+
+
+def _request(obs: RobotObservation, subtask: str, epoch: int, robot: str = "r0") -> cerebellum_pb2.ActRequest:
+    req = cerebellum_pb2.ActRequest(subtask=subtask, epoch=epoch)
+    observation_to_proto(obs, robot_id=robot, seq=epoch, capture_time=0.0, out=req.observation)
+    return req
+
+
+def test_served_and_batched_across_concurrent_requests(checkpoint: Path) -> None:
+    with serve_in_thread("cerebellum", "flow", {"checkpoint": str(checkpoint)}) as srv:
+        channel = grpc.insecure_channel(srv.address, options=[("grpc.max_send_message_length", 1 << 24)])
+        stub = cerebellum_pb2_grpc.CerebellumStub(channel)
+        card = stub.Describe(common_pb2.DescribeRequest(), timeout=5)
+        assert (card.backend, card.horizon, card.reads_privileged) == ("flow", 10, False)
+        results: dict[int, object] = {}
+
+        def call(k: int) -> None:
+            try:
+                subtask = G if k != 3 else "fly to the moon"
+                results[k] = stub.Act(_request(_obs(k), subtask, epoch=k + 1, robot=f"r{k}"), timeout=30)
+            except grpc.RpcError as e:
+                results[k] = e
+
+        threads = [threading.Thread(target=call, args=(k,)) for k in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        bad = results.pop(3)
+        assert isinstance(bad, grpc.RpcError) and bad.code() == grpc.StatusCode.INVALID_ARGUMENT
+        for k, chunk in results.items():
+            assert chunk_from_proto(chunk).shape == (10, 14) and chunk.epoch == k + 1
+        assert max(srv.server.servicer.batch_sizes) > 1  # concurrent calls shared a forward pass
+        with pytest.raises(grpc.RpcError) as too_long:
+            req = _request(_obs(0), G, epoch=1)
+            req.horizon = 11
+            stub.Act(req, timeout=10)
+        assert too_long.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "at most 10" in too_long.value.details()
+        channel.close()
+
+
+def test_an_exported_checkpoint_predicts_the_same_within_half_precision(checkpoint: Path, tmp_path: Path) -> None:
+    from trisystem import cli
+
+    out = tmp_path / "shipped"
+    assert cli.main(["cerebellum", "export", "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
+    a, b = P.load(checkpoint), P.load(out)
+    obs = _obs(1)
+    tiles = a.config.views.tile(obs.images)[None]
+    import torch
+
+    noise = torch.zeros((1, 10 * 14))
+    np.testing.assert_allclose(a.predict(tiles, obs.state[None], [G], noise),
+                               b.predict(tiles, obs.state[None], [G], noise), atol=2e-2)
+    assert (out / "model.safetensors").stat().st_size < (checkpoint / "model.safetensors").stat().st_size
