@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Reproduces the twin models of models/MANIFEST.json (`make models`): records the twin datasets, trains the
 # Critic (tiny recipe) and the annotation retrieval model, calibrates and evaluates them, exports the checkpoints.
-# Stages: `collect`, `critic`, `annotation`, or `all` (default). Hours of CPU on 2 cores: collection runs two
-# recorders side by side (~45 s per rendered episode each), Critic training ~3 min per epoch on 100 episodes.
+# Stages: `collect`, `critic`, `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum`
+# (the flow policy on that set, and the Single baseline's), or `all` (default). Hours of CPU on 2 cores:
+# collection runs two recorders side by side, Critic training ~3 min per epoch on 100 episodes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/trisystem
@@ -41,6 +42,19 @@ stage_critic() {
   cp "$DATA/critic-eval.png" models/critic/tiny/eval.png
 }
 
+PAPER=${PAPER:-data/paper}
+stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single baseline's (the instruction only)
+  local args=(--data "$PAPER/a" "$PAPER/b" --epochs 8 --frame-stride 3 --seed 0 --threads 2 --cache "$DATA/flow-cache")
+  $T cerebellum train "${args[@]}" --out "$DATA/cerebellum/flow"
+  $T cerebellum train "${args[@]}" --phrasing instruction --out "$DATA/cerebellum/single"
+  $T cerebellum eval --checkpoint "$DATA/cerebellum/flow" --scenario ordered scattered --episodes 20 \
+    --json "$DATA/cerebellum/flow-eval.json"
+  $T cerebellum export --checkpoint "$DATA/cerebellum/flow" --out models/cerebellum/flow \
+    --manifest models/MANIFEST.json --metrics "$DATA/cerebellum/flow-eval.json"
+  $T cerebellum export --checkpoint "$DATA/cerebellum/single" --out models/cerebellum/single \
+    --manifest models/MANIFEST.json
+}
+
 stage_annotation() {
   $T annotate train --data "$DATA/train_a" --data "$DATA/train_b" --out models/annotation/retrieval
   $T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
@@ -50,7 +64,9 @@ case "${1:-all}" in
   collect) stage_collect ;;
   critic) stage_critic ;;
   annotation) stage_annotation ;;
-  all) stage_collect; stage_critic; stage_annotation ;;
-  *) echo "usage: $0 [collect|critic|annotation|all]" >&2; exit 2 ;;
+  data) bash scripts/collect-data.sh ;;
+  cerebellum) stage_cerebellum ;;
+  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum ;;
+  *) echo "usage: $0 [collect|critic|annotation|data|cerebellum|all]" >&2; exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"

@@ -49,3 +49,14 @@ def panel(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Panel]:
         yield Panel(url=config.http_url, token=token, robot=config.robot_id, stack=stack)
     finally:
         stack.stop()
+
+
+@pytest.fixture(scope="session")
+def recorded(tmp_path_factory: pytest.TempPathFactory):
+    """A small twin recording (3 short Ordered episodes, faults 0.5) that the learned models' tests train on."""
+    from trisystem import cli
+
+    out = tmp_path_factory.mktemp("twin_recording") / "ds"
+    assert cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "3", "--max-steps", "40",
+                     "--faults", "0.5", "--out", str(out), "--no-progress"]) == 0
+    return out

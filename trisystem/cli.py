@@ -19,6 +19,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "serve": ("services.cli", "run one model server: brain, cerebellum or critic"),
     "orchestrator": ("orchestrator.cli", "run the orchestrator service (agent link, scheduling, panel)"),
     "agent": ("robot_agent.cli", "run the robot agent (twin or hardware)"),
+    "brain": ("services.brain.cli", "train, evaluate and export the learned Brain"),
     "critic": ("services.critic.cli", "train, evaluate and calibrate the Critic"),
     "cerebellum": ("trisystem.evaluation.cerebellum", "train, evaluate in closed loop, export the learned Cerebellum"),
     "annotate": ("annotation.cli", "automated subtask annotation: train retrieval, annotate, evaluate"),

@@ -10,6 +10,7 @@ from trisystem.observation import RobotObservation
 # name -> "module:Class"; a backend's module is imported only when chosen.
 BACKENDS: dict[str, str] = {
     "oracle": "services.brain.oracle:OracleBrain",
+    "florence2": "services.brain.learned.backend:Florence2Brain",
 }
 
 

@@ -84,6 +84,11 @@ class BackendUnavailable(RuntimeError):
     client gets UNAVAILABLE, which it retries, not INTERNAL."""
 
 
+class NoAnswer(RuntimeError):
+    """What a learned backend raises when the model supports no allowed answer with enough probability (the
+    message names the answer it preferred): the client gets ABORTED, a refusal it may ask again, never a guess."""
+
+
 class Backend(abc.ABC):
     """A model behind one of the three servers, configured by its typed ``Options``."""
 

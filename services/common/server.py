@@ -28,7 +28,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 import trisystem
-from services.common.backend import Backend, BackendUnavailable, Card, load_backend
+from services.common.backend import Backend, BackendUnavailable, Card, NoAnswer, load_backend
 from services.common.executor import WorkerThread
 from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
@@ -276,6 +276,8 @@ class ModelServer:
             await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
         except BackendUnavailable as e:
             await self._abort(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
+        except NoAnswer as e:
+            await self._abort(context, method, grpc.StatusCode.ABORTED, str(e))
         except asyncio.CancelledError:
             self.metrics.count(method, grpc.StatusCode.CANCELLED.name)
             raise

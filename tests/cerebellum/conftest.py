@@ -1,4 +1,4 @@
-"""A small twin recording and a flow policy trained a few steps on it (real trainer, real checkpoint)."""
+"""A flow policy trained a few steps on the small twin recording (real trainer, real checkpoint)."""
 
 from __future__ import annotations
 
@@ -7,14 +7,6 @@ from pathlib import Path
 import pytest
 
 from trisystem import cli
-
-
-@pytest.fixture(scope="session")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("flow_data") / "ds"
-    assert cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "3", "--max-steps", "40",
-                     "--faults", "0.5", "--out", str(out), "--no-progress"]) == 0
-    return out
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,6 @@
 """``trisystem bench``: runs every part's benchmarks and keeps their figures as JSON.
 
-Each part has a ``bench.py`` with ``run() -> dict`` that prints its figures as it goes.
+``PARTS`` names each benchmark's module; each has ``run() -> dict`` that prints its figures as it goes.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ PARTS: dict[str, str] = {
     "scheduler": "orchestrator.bench",
     "services": "services.common.bench",
     "transport": "trisystem.bench.runtime",
+    "cerebellum": "services.cerebellum.flow.bench",
 }
 
 

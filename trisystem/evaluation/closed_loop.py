@@ -11,7 +11,6 @@ intervals.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -21,18 +20,9 @@ from typing import Any
 from tqdm import tqdm
 
 from trisystem import vocabulary
+from trisystem.intervals import wilson
 from trisystem.launcher import Stack, StackConfig, control_token, robot_connected
 from trisystem.run import start_task, wait_task
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a rate (95 % by default); (0, 1) when n is 0."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 @dataclass

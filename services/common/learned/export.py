@@ -70,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "this manifest, e.g. models/MANIFEST.json")
     p.add_argument("--what", default="", help="manifest: what the model is")
     p.add_argument("--how-made", default="", help="manifest: the commands that made it")
-    p.add_argument("--metrics", default="", help="manifest: a JSON file of its figures")
+    p.add_argument("--metrics", default="", help="manifest: a JSON file of its figures (lists left out)")
 
 
 def command(args: argparse.Namespace, records: Sequence[str], writer: Callable[[torch.dtype], WeightsWriter]) -> int:
@@ -79,8 +79,9 @@ def command(args: argparse.Namespace, records: Sequence[str], writer: Callable[[
     print(json.dumps({"out": args.out, "sha256": sha}))
     if args.manifest:
         fields: dict[str, Any] = {k: v for k, v in (("what", args.what), ("how_made", args.how_made)) if v}
-        if args.metrics:
-            fields["metrics"] = json.loads(Path(args.metrics).read_text())
+        if args.metrics:  # the figures, not the per-episode lists behind them
+            doc = json.loads(Path(args.metrics).read_text())
+            fields["metrics"] = {"source": args.metrics, **{k: v for k, v in doc.items() if not isinstance(v, list)}}
         entry = update_manifest(Path(args.out) / checkpoint.WEIGHTS_FILE, fields, Path(args.manifest))
         print(f"manifest {args.manifest}: entry {entry['file']} written")
     return 0

@@ -66,6 +66,67 @@ def to_pixels(tiles: np.ndarray) -> torch.Tensor:
     return x.permute(0, 3, 1, 2).contiguous()
 
 
+class EncoderInputs:
+    """A Florence-2 model's encoder inputs: the image placeholders, then a tokenized prompt, right-padded into a
+    batch with the pixels of the tiled views (the prompts' ids are cached: a model sees few distinct ones)."""
+
+    def __init__(self, model: Florence2ForConditionalGeneration, tokenizer: PreTrainedTokenizerBase,
+                 recipe: ModelRecipe) -> None:
+        self.tokenizer = tokenizer
+        self.image_shape = recipe.image_shape
+        self.image_token_id = int(model.config.image_token_id)
+        self.n_image_tokens = num_image_tokens(model.config.vision_config, *self.image_shape)
+        self._cache: dict[str, list[int]] = {}
+
+    def prompt_ids(self, prompt: str) -> list[int]:
+        """Image placeholders, then the tokenized ``prompt``."""
+        ids = self._cache.get(prompt)
+        if ids is None:
+            ids = [self.image_token_id] * self.n_image_tokens + self.tokenizer(prompt)["input_ids"]
+            self._cache[prompt] = ids
+        return ids
+
+    def batch(self, tiles: np.ndarray, prompts: list[str]) -> dict[str, torch.Tensor]:
+        """Model inputs for tiled images (N, H, W, 3) uint8 and their prompts."""
+        if tiles.ndim != 4 or tiles.shape[1:] != (*self.image_shape, 3):
+            raise ValueError(f"tiles must be (N, {self.image_shape[0]}, {self.image_shape[1]}, 3), got {tiles.shape}")
+        if len(prompts) != len(tiles):
+            raise ValueError(f"{len(tiles)} images but {len(prompts)} prompts")
+        rows = [self.prompt_ids(p) for p in prompts]
+        width = max(len(r) for r in rows)
+        ids = torch.full((len(rows), width), int(self.tokenizer.pad_token_id), dtype=torch.long)
+        mask = torch.zeros((len(rows), width), dtype=torch.long)
+        for i, r in enumerate(rows):
+            ids[i, : len(r)] = torch.tensor(r)
+            mask[i, : len(r)] = 1
+        return {"input_ids": ids, "attention_mask": mask, "pixel_values": to_pixels(tiles)}
+
+
+@torch.inference_mode()
+def answer_log_likelihoods(model: Florence2ForConditionalGeneration, inputs: dict[str, torch.Tensor],
+                           answers: list[list[int]], decoder_start_id: int) -> torch.Tensor:
+    """(N, C): the total log-probability of each candidate answer (token ids, ending in ``</s>``) for each of the
+    N encoder inputs, by teacher forcing. The vision tower and the encoder run once per input; only the decoder
+    runs once per (input, answer)."""
+    from transformers.modeling_outputs import BaseModelOutput
+
+    enc = model(**inputs, decoder_input_ids=torch.full((len(inputs["input_ids"]), 1), decoder_start_id)
+                ).encoder_last_hidden_state
+    n, c = enc.shape[0], len(answers)
+    width = max(len(a) for a in answers)
+    targets = torch.full((c, width), -1, dtype=torch.long)
+    for i, a in enumerate(answers):
+        targets[i, : len(a)] = torch.tensor(a)
+    dec_in = torch.cat([torch.full((c, 1), decoder_start_id), targets[:, :-1].clamp_min(0)], dim=1)
+    out = model(encoder_outputs=BaseModelOutput(last_hidden_state=enc.repeat_interleave(c, 0)),
+                attention_mask=inputs["attention_mask"].repeat_interleave(c, 0),
+                decoder_input_ids=dec_in.repeat(n, 1)).logits.float()
+    logp = torch.log_softmax(out, dim=-1)
+    t = targets.repeat(n, 1)
+    picked = logp.gather(2, t.clamp_min(0)[..., None])[..., 0] * (t >= 0)
+    return picked.sum(1).reshape(n, c)
+
+
 def _conv_out(n: int, k: int, s: int, p: int) -> int:
     return (n + 2 * p - k) // s + 1
 

@@ -29,7 +29,7 @@ import torch
 from transformers import Florence2ForConditionalGeneration, PreTrainedTokenizerBase
 
 from services.common.learned import checkpoint, florence2
-from services.common.learned.florence2 import ModelRecipe, num_image_tokens, to_pixels
+from services.common.learned.florence2 import EncoderInputs, ModelRecipe
 from services.common.learned.training import OptimConfig
 from services.critic.backend import PROMPT
 from services.critic.learned.tokenizer import add_critic_tokens, build_tokenizer, verdict_tokens
@@ -107,10 +107,9 @@ class CriticModel:
         self.tokenizer = tokenizer
         self.recipe = recipe
         self.verdicts = verdict_tokens(tokenizer)
-        self.image_token_id = int(model.config.image_token_id)
-        h, w = self.image_shape
-        self.n_image_tokens = num_image_tokens(model.config.vision_config, h, w)
-        self._prompt_cache: dict[str, list[int]] = {}
+        self.inputs = EncoderInputs(model, tokenizer, recipe)
+        self.image_token_id = self.inputs.image_token_id
+        self.n_image_tokens = self.inputs.n_image_tokens
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -135,28 +134,11 @@ class CriticModel:
 
     def prompt_ids(self, subtask: str) -> list[int]:
         """Encoder input ids for ``subtask``: image placeholders, then the tokenized prompt."""
-        ids = self._prompt_cache.get(subtask)
-        if ids is None:
-            ids = [self.image_token_id] * self.n_image_tokens + self.tokenizer(PROMPT.format(subtask=subtask))[
-                "input_ids"]
-            self._prompt_cache[subtask] = ids
-        return ids
+        return self.inputs.prompt_ids(PROMPT.format(subtask=subtask))
 
     def batch_inputs(self, tiles: np.ndarray, subtasks: list[str]) -> dict[str, torch.Tensor]:
         """Model inputs for a batch of tiled images (N, H, W, 3) uint8 and their subtasks (padded on the right)."""
-        if tiles.ndim != 4 or tiles.shape[1:] != (*self.image_shape, 3):
-            raise ValueError(f"tiles must be (N, {self.image_shape[0]}, {self.image_shape[1]}, 3), got {tiles.shape}")
-        if len(subtasks) != len(tiles):
-            raise ValueError(f"{len(tiles)} images but {len(subtasks)} subtasks")
-        rows = [self.prompt_ids(s) for s in subtasks]
-        width = max(len(r) for r in rows)
-        pad = int(self.tokenizer.pad_token_id)
-        ids = torch.full((len(rows), width), pad, dtype=torch.long)
-        mask = torch.zeros((len(rows), width), dtype=torch.long)
-        for i, r in enumerate(rows):
-            ids[i, : len(r)] = torch.tensor(r)
-            mask[i, : len(r)] = 1
-        return {"input_ids": ids, "attention_mask": mask, "pixel_values": to_pixels(tiles)}
+        return self.inputs.batch(tiles, [PROMPT.format(subtask=s) for s in subtasks])
 
     def target_ids(self, texts: list[str]) -> torch.Tensor:
         """Targets (N, 2): the verdict token then ``</s>``; ``ValueError`` for a text that is not a verdict."""

@@ -1,0 +1,123 @@
+"""The Brain's samples: the moments the runtime asks it, read off annotated episodes (``subtask_auto`` by default).
+
+The labels' runs are the subtask segments. At each moment the sample is the frame, the memory m the runtime would
+send and the subtask that follows:
+
+- ``start``: the first frames, m = None, the first segment's subtask;
+- ``completed``: around each segment's end, m = "g completed", the next segment's subtask (the terminal string
+  after the last one);
+- ``accident``: around the end of a segment the twin flagged as an accident (``anomaly_gt``), m = "accident
+  happened", the next segment's subtask: a retry, or righting the cup when the accident knocked it over;
+- ``stagnation``: frames inside a segment, m = "stagnation timeout", the segment's own subtask (after the reset the
+  work is still to do).
+
+``window`` frames on each side of a boundary are samples too: the runtime's frame is never exactly the boundary
+frame. With ``arm_explicit`` the subtasks (answers and memories) are each attempt's recorded arm-explicit phrasing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.brain.learned.model import BrainTrainConfig
+from services.common.learned.tiles import ViewSpec, cached_tiles
+from trisystem import vocabulary
+from trisystem.dataset.reader import DatasetUnion, Episode
+
+KINDS = ("start", "completed", "accident", "stagnation")
+
+
+@dataclass(frozen=True)
+class Moment:
+    episode: int
+    frame: int
+    kind: str
+    memory: str
+    target: str
+
+
+def runs(labels: Sequence[str], terminal: str) -> list[tuple[int, int, str]]:
+    """(start, end, label) of each run of one label (empty and terminal frames split runs and are left out)."""
+    out: list[tuple[int, int, str]] = []
+    start = 0
+    for t in range(1, len(labels) + 1):
+        if t == len(labels) or labels[t] != labels[start]:
+            if labels[start] and labels[start] != terminal:
+                out.append((start, t, str(labels[start])))
+            start = t
+    return out
+
+
+def _explicit(ep: Episode, start: int, end: int, base: str) -> str | None:
+    """The arm-explicit phrasing the twin recorded for the attempt in the middle of [start, end)."""
+    v = vocabulary.load()
+    mid = (start + end) // 2
+    for s, e, x in zip(ep.meta.get("segments/start") or [], ep.meta.get("segments/end") or [],
+                       ep.meta.get("segments/subtask_explicit") or [], strict=False):
+        if s <= mid < e and x and v.base_of(x).text == v.base_of(base).text:
+            return str(x)
+    return None
+
+
+def episode_moments(ep: Episode, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:
+    """Every sample of one episode."""
+    v = vocabulary.load()
+    segs = runs([str(x) for x in ep.subtask(config.source)], v.terminal)
+    if config.arm_explicit:
+        named = [(s, e, _explicit(ep, s, e, g)) for s, e, g in segs]
+        segs = [(s, e, g) for s, e, g in named if g is not None]
+    if not segs:
+        return []
+    n, w = ep.length, config.window
+    out = [Moment(ep.index, f, "start", "", segs[0][2]) for f in range(0, min(n, w + 1))]
+    for k, (s, e, g) in enumerate(segs):
+        nxt = segs[k + 1][2] if k + 1 < len(segs) else v.terminal
+        accident = bool(ep.anomaly[e - 1])
+        kind, memory = ("accident", v.memory_accident) if accident else ("completed", v.completed(g))
+        out += [Moment(ep.index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
+        inner = np.arange(s + w, e - w)
+        if len(inner) and not accident:
+            for f in rng.choice(inner, size=min(config.stagnation_per_segment, len(inner)), replace=False):
+                out.append(Moment(ep.index, int(f), "stagnation", v.memory_stagnation, g))
+    return out
+
+
+class TileRows:
+    """A view of cached tiles in sample order (a frame may serve several samples)."""
+
+    def __init__(self, tiles: np.ndarray, rows: np.ndarray) -> None:
+        self.tiles, self.rows = tiles, rows
+
+    def __getitem__(self, idx: np.ndarray) -> np.ndarray:
+        return np.asarray(self.tiles[self.rows[idx]])
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+@dataclass
+class Samples:
+    tiles: TileRows  # row i: the tiled views of moments[i]
+    moments: list[Moment]
+
+    def __len__(self) -> int:
+        return len(self.moments)
+
+
+def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: BrainTrainConfig, views: ViewSpec,
+                  cache_dir: Path, seed: int = 0, progress: bool = True) -> Samples:
+    """The samples of ``episodes``, their views decoded once and cached."""
+    moments = []
+    for e in episodes:
+        moments += episode_moments(ds.episode(e), config, np.random.default_rng([seed, e]))
+    if not moments:
+        raise ValueError(f"no decision moments in {ds.root} (labels {config.source!r} missing?)")
+    frames = sorted({(m.episode, m.frame) for m in moments})
+    row = {f: i for i, f in enumerate(frames)}
+    tiles = cached_tiles(ds, frames, views, cache_dir, progress)
+    order = [row[(m.episode, m.frame)] for m in moments]
+    return Samples(tiles=TileRows(tiles, np.array(order)), moments=moments)

@@ -1,0 +1,101 @@
+"""The learned Brain: trained on a recorded dataset, evaluated, served; constrained to its vocabulary; blind to
+privileged truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from services.brain.backend import BACKENDS
+from services.brain.learned import model as M
+from services.brain.learned.data import episode_moments, runs
+from services.brain.learned.decoding import DecodeConfig, plan
+from services.common.backend import NoAnswer, load_backend
+from services.common.testing import serve_in_thread
+from trisystem import cli, vocabulary
+from trisystem.codec import observation_to_proto
+from trisystem.dataset.reader import LeRobotDataset
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
+from trisystem.v1 import brain_pb2, brain_pb2_grpc
+from trisystem.views import CAMERAS
+
+VOCAB = vocabulary.load()
+
+
+@pytest.fixture(scope="module")
+def brain_checkpoint(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("brain") / "tiny"
+    assert cli.main(["brain", "train", "--data", str(recorded), "--out", str(out), "--source", "gt",
+                     "--view-size", "32", "--epochs", "1", "--batch-size", "16", "--val-fraction", "0.34",
+                     "--threads", "1", "--quiet"]) == 0
+    return out
+
+
+def _obs(seed: int = 0, truth: PrivilegedTruth | None = None) -> RobotObservation:
+    rng = np.random.default_rng(seed)
+    return RobotObservation(images={c: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in CAMERAS},
+                            state=np.zeros(14, np.float32), privileged=truth)
+
+
+def test_decision_moments_follow_the_segments(recorded: Path) -> None:
+    ep = LeRobotDataset(recorded).episode(1)
+    cfg = M.BrainTrainConfig(source="gt", window=2)
+    moments = episode_moments(ep, cfg, np.random.default_rng(0))
+    segs = runs([str(x) for x in ep.subtask("gt")], VOCAB.terminal)
+    assert moments[0].kind == "start" and moments[0].memory == "" and moments[0].target == segs[0][2]
+    for m in moments:
+        assert m.target in M.answers(False)
+        if m.kind == "completed":
+            assert m.memory.endswith(" completed")
+        if m.kind == "stagnation":
+            assert m.memory == VOCAB.memory_stagnation
+
+
+def test_train_and_eval_write_their_figures(brain_checkpoint: Path, recorded: Path, tmp_path: Path) -> None:
+    metrics = json.loads((brain_checkpoint / "metrics.json").read_text())
+    assert metrics["train_samples"] > 0 and "accuracy" in metrics["final"]["val"]
+    out = tmp_path / "eval.json"
+    assert cli.main(["brain", "eval", "--checkpoint", str(brain_checkpoint), "--data", str(recorded), "--json",
+                     str(out), "--latency-calls", "16", "--quiet"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["confusion"]) == set(M.answers(False)) and res["samples"] > 0
+    assert sum(sum(r.values()) for r in res["confusion"].values()) == res["samples"]
+    assert res["latency"]["threads"] == 1 and (tmp_path / "eval.png").stat().st_size > 1000
+
+
+def test_constrained_decoding_refuses_what_the_vocabulary_does_not_hold(brain_checkpoint: Path) -> None:
+    """Answers are always vocabulary strings; asked to be sure beyond what the model gives, it refuses and names
+    the answer it preferred."""
+    brain = M.load(brain_checkpoint)
+    tile = brain.recipe.tile(_obs(3).images)[None]
+    free = plan(brain, tile, [VOCAB.instruction], [""], DecodeConfig(min_prob=0.0, min_mass=0.0))[0]
+    assert free.subtask in M.answers(False)
+    refused = plan(brain, tile, [VOCAB.instruction], [""], DecodeConfig(min_prob=0.0, min_mass=1.0))[0]
+    assert refused.subtask is None and refused.preferred in M.answers(False) and refused.mass < 1.0
+    backend = load_backend(BACKENDS, "florence2", {"checkpoint": str(brain_checkpoint), "min_prob": "1.0"})
+    backend.load()
+    with pytest.raises(NoAnswer, match="no_plan: the Brain preferred"):
+        backend.plan(_obs(3), VOCAB.instruction, "")
+
+
+def test_served_and_blind_to_privileged_truth(brain_checkpoint: Path) -> None:
+    lie = PrivilegedTruth("ordered", (ObjectPose("cup_a", (9.0, 9.0, 9.0), (1.0, 0.0, 0.0, 0.0)),),
+                          completed_subtasks=tuple(s.text for s in VOCAB.subtasks), task_success=True)
+    backend = load_backend(BACKENDS, "florence2", {"checkpoint": str(brain_checkpoint), "min_prob": "0"})
+    backend.load()
+    assert backend.card().reads_privileged is False
+    answers = {backend.plan(_obs(1, t), VOCAB.instruction, VOCAB.completed(VOCAB.subtasks[0].text))
+               for t in (None, lie)}
+    assert len(answers) == 1
+    with serve_in_thread("brain", "florence2", {"checkpoint": str(brain_checkpoint), "min_prob": "1.0"}) as srv:
+        stub = brain_pb2_grpc.BrainStub(grpc.insecure_channel(
+            srv.address, options=[("grpc.max_send_message_length", 1 << 24)]))
+        req = brain_pb2.PlanRequest(instruction=VOCAB.instruction)
+        observation_to_proto(_obs(2), robot_id="r0", seq=1, capture_time=0.0, out=req.observation)
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Plan(req, timeout=20)
+        assert refused.value.code() == grpc.StatusCode.ABORTED and "no_plan" in refused.value.details()
