@@ -35,6 +35,8 @@ PREEMPTIONS = Counter("trisystem_preemptions", "Algorithm 1 triggers that preemp
 TRIGGERS_WITHHELD = Counter("trisystem_triggers_withheld", "Critic ticks whose trigger condition held but did not "
                             "preempt: held (rearm_ticks) or an <aci> not yet confirmed (aci_confirm)",
                             ["robot", "reason"], registry=REGISTRY)
+BRAIN_NO_PLAN = Counter("trisystem_brain_no_plan", "Brain answers refused as no plan (the model supported no "
+                        "subtask with enough probability); the query is asked again", ["robot"], registry=REGISTRY)
 CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped on arrival, by why",
                            ["robot", "reason"], registry=REGISTRY)
 CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",

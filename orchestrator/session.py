@@ -19,6 +19,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import grpc
+
 from orchestrator import metrics
 from orchestrator.clients import ModelCallError, ModelClients
 from orchestrator.events import EventHub
@@ -319,6 +321,9 @@ class Session:
             try:
                 timed = await self.clients.plan(obs, self.scheduler.instruction, query.memory, robot=self.robot)
             except ModelCallError as e:
+                if e.code == grpc.StatusCode.ABORTED:  # no plan: counted, logged, asked again on a newer frame
+                    metrics.BRAIN_NO_PLAN.labels(robot=self.robot).inc()
+                    self.tally.no_plans += 1
                 backoff = await self._failed("brain", e, backoff)
                 continue
             break

@@ -27,6 +27,7 @@ class EpisodeTally:
     chunks_discarded: dict[str, int] = field(default_factory=dict)
     critic_evaluations: int = 0
     verdicts_dropped: int = 0
+    no_plans: int = 0  # Brain answers refused as no plan
     degraded: list[dict[str, Any]] = field(default_factory=list)
     twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool] | None = None
 
@@ -51,7 +52,7 @@ class EpisodeTally:
             "subtasks": list(self.subtasks),
             "brain_calls": dict(status.brain_calls), "preemptions": dict(status.preemptions),
             "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
-            "no_verdicts": scheduler.no_verdicts,
+            "no_verdicts": scheduler.no_verdicts, "brain_no_plans": self.no_plans,
             "held_ticks": scheduler.held_ticks, "aci_unconfirmed_ticks": scheduler.unconfirmed_ticks,
             "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,
             "chunks_discarded": dict(self.chunks_discarded), "final_epoch": epoch,

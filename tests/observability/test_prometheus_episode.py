@@ -35,7 +35,8 @@ DOCUMENTED = {
         "trisystem_brain_calls": ("counter", {"robot", "reason"}),
         "trisystem_critic_evaluations": ("counter", {"robot"}),
         "trisystem_preemptions": ("counter", {"robot", "reason"}),
-        "trisystem_triggers_withheld": ("counter", {"robot", "reason"}),  # beyond §7: the scheduler's extensions
+        "trisystem_triggers_withheld": ("counter", {"robot", "reason"}),  # the scheduler's extensions
+        "trisystem_brain_no_plan": ("counter", {"robot"}),
         "trisystem_chunks_discarded": ("counter", {"robot", "reason"}),
         "trisystem_control_overruns": ("counter", {"robot"}),
         "trisystem_critic_value": ("gauge", {"robot"}),
@@ -45,7 +46,7 @@ DOCUMENTED = {
         "trisystem_control_period_seconds": ("histogram", {"robot"}),
     },
     "server": {"trisystem_model_seconds": ("histogram", {"service"}),
-               # beyond §7: which backend serves
+               # which backend serves
                "trisystem_server_info": ("gauge", {"service", "backend", "checkpoint_sha256", "reads_privileged"})},
 }
 SUFFIXES = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum"), "gauge": ("",)}
