@@ -11,6 +11,7 @@ from trisystem.observation import RobotObservation
 BACKENDS: dict[str, str] = {
     "oracle": "services.brain.oracle:OracleBrain",
     "florence2": "services.brain.learned.backend:Florence2Brain",
+    "hf": "services.brain.hf:HFBrain",
 }
 
 
