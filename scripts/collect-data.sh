@@ -28,7 +28,8 @@ part b scattered 0 100 fallen 50 50 2> "$DATA/collect-b.log" &
 wait
 t1=$(date +%s)
 for p in a b; do
-  $T annotate run --data "$DATA/$p"
+  $T annotate run --data "$DATA/$p" 2> "$DATA/annotate-$p.log" &
 done
+wait
 t2=$(date +%s)
 echo "collected in $(( (t1 - t0) / 60 )) min, annotated in $(( (t2 - t1) / 60 )) min: $DATA/a $DATA/b"
