@@ -23,6 +23,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "critic": ("services.critic.cli", "train, evaluate and calibrate the Critic"),
     "cerebellum": ("trisystem.evaluation.cerebellum", "train, evaluate in closed loop, export the learned Cerebellum"),
     "annotate": ("annotation.cli", "automated subtask annotation: train retrieval, annotate, evaluate"),
+    "eval": ("trisystem.evaluation.cli", "closed-loop evaluation through the stack, scored from the twin"),
     "bench": ("trisystem.bench", "run the benchmarks and write their figures"),
 }
 

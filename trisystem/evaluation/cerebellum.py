@@ -13,7 +13,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-EVAL_SEED_START = 2000  # closed-loop seeds: no trainer sees them (training 0-99, the Critic's held-out set 1000+)
+from trisystem.evaluation.cli import add_episode_arguments
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -45,24 +45,11 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from trisystem.evaluation import closed_loop
-    from trisystem.launcher import StackConfig, free_ports
+    from trisystem.evaluation.cli import run_episodes
 
-    brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
-    options = [f"checkpoint={Path(args.checkpoint).resolve()}"] if args.checkpoint else []
-    config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
-                         critic_port=critic, robot_id="eval-0", brain_backend="oracle", cerebellum_backend="flow",
-                         cerebellum_options=tuple(options), critic_backend=args.critic)
-    seeds = list(range(args.seed_start, args.seed_start + args.episodes))
-    outcomes = closed_loop.run(config, args.scenario, seeds, mode="tri", time_limit_s=args.time_limit,
-                               progress=not args.quiet)
-    doc = closed_loop.report(outcomes, {"checkpoint": args.checkpoint or "models/cerebellum/flow",
-                                        "brain": "oracle", "critic": args.critic or "florence2",
-                                        "seeds": seeds, "time_limit_s": args.time_limit, "clock": "wall"})
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
-    print(json.dumps(doc["table"], indent=2))
-    return 0
+    options = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()
+    return run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options),
+                               "critic": (args.critic, ())})
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -110,13 +97,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
 
     e = sub.add_parser("eval", help="closed-loop episodes with the policy as System One (oracle Brain)")
     e.add_argument("--checkpoint", default="", help="default: models/cerebellum/flow")
-    e.add_argument("--scenario", nargs="+", default=["ordered", "scattered", "left_cup", "fallen"])
-    e.add_argument("--episodes", type=int, default=20, help="per scenario")
-    e.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
     e.add_argument("--critic", default="oracle", help="Critic backend: oracle (default) or florence2")
-    e.add_argument("--time-limit", type=float, default=120.0, help="seconds per episode")
-    e.add_argument("--json", required=True)
-    e.add_argument("--quiet", action="store_true")
+    add_episode_arguments(e)
     e.set_defaults(func=_eval)
 
     x = sub.add_parser("export", help="copy a trained checkpoint for shipping (half-precision weights, no state)")
