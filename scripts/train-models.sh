@@ -2,7 +2,7 @@
 # Reproduces the twin models of models/MANIFEST.json (`make models`): records the twin datasets, trains the
 # Critic (tiny recipe) and the annotation retrieval model, calibrates and evaluates them, exports the checkpoints.
 # Stages: `collect`, `critic`, `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum`
-# (the flow policy on that set, and the Single baseline's), or `all` (default). Hours of CPU on 2 cores:
+# (the flow policy on that set, and the Single baseline's), `brain`, or `all` (default). Hours of CPU on 2 cores:
 # collection runs two recorders side by side, Critic training ~3 min per epoch on 100 episodes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -55,6 +55,14 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
     --manifest models/MANIFEST.json
 }
 
+stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
+  $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 8 --seed 0 --threads 2 \
+    --cache "$DATA/brain-cache"
+  $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/eval" --source gt --json "$DATA/brain/eval.json"
+  $T brain export --checkpoint "$DATA/brain/tiny" --out models/brain/tiny --manifest models/MANIFEST.json \
+    --metrics "$DATA/brain/eval.json"
+}
+
 stage_annotation() {
   $T annotate train --data "$DATA/train_a" --data "$DATA/train_b" --out models/annotation/retrieval
   $T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
@@ -66,7 +74,8 @@ case "${1:-all}" in
   annotation) stage_annotation ;;
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
-  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum ;;
-  *) echo "usage: $0 [collect|critic|annotation|data|cerebellum|all]" >&2; exit 2 ;;
+  brain) stage_brain ;;
+  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_brain ;;
+  *) echo "usage: $0 [collect|critic|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"
