@@ -4,10 +4,8 @@ every epoch: constrained-decoding accuracy by moment kind; resume; ``metrics.jso
 from __future__ import annotations
 
 import dataclasses
-import random
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,22 +15,16 @@ from services.brain.learned import model as M
 from services.brain.learned.data import KINDS, Samples, build_samples
 from services.brain.learned.decoding import plan
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
 from trisystem import vocabulary
 from trisystem.dataset.reader import open_dataset
 
 
-@dataclass
-class TrainArgs:
-    data: list[Path]
-    out: Path
+@dataclass(kw_only=True)
+class TrainArgs(RunArgs):
+    """One Brain training run."""
+
     recipe: M.Recipe
-    seed: int = 0
-    val_fraction: float = 0.1
-    resume: bool = False
-    threads: int = 2
-    cache_dir: Path | None = None
-    progress: bool = True
     max_val: int = 600
 
 
@@ -66,16 +58,12 @@ def accuracy(brain: M.BrainModel, s: Samples, rows: np.ndarray, batch: int = 32)
 
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) a Brain; returns the final metrics (also written to ``out/metrics.json``)."""
-    torch.set_num_threads(args.threads)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    args.seed_everything()
     cfg, out = args.recipe.train, args.out
     ds = open_dataset(args.data)
     train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
-    cache = args.cache_dir or (out / "cache")
-    tr = build_samples(ds, train_eps, cfg, args.recipe, cache, args.seed, args.progress)
-    va = build_samples(ds, val_eps, cfg, args.recipe, cache, args.seed, args.progress) if val_eps else None
+    tr = build_samples(ds, train_eps, cfg, args.recipe, args.cache, args.seed, args.progress)
+    va = build_samples(ds, val_eps, cfg, args.recipe, args.cache, args.seed, args.progress) if val_eps else None
     brain = M.load(out) if will_resume(out, args.resume) else M.build(args.recipe, seed=args.seed)
     instruction = vocabulary.load().instruction
     tgt = targets(brain, [m.target for m in tr.moments])

@@ -4,9 +4,7 @@ the prompts and the split) and the loop's ``train_state.pt`` to ``out``."""
 
 from __future__ import annotations
 
-import random
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,25 +16,17 @@ from services.cerebellum.flow.data import Samples, build_samples
 from services.cerebellum.flow.model import FlowPolicy
 from services.cerebellum.flow.processor import Normalizer, TextTable
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
 from trisystem.dataset.reader import open_dataset
 
 VAL_STRIDE = 10  # validation frames: every 10th kept frame of the held-out episodes
 
 
-@dataclass
-class TrainArgs:
-    """One training run."""
+@dataclass(kw_only=True)
+class TrainArgs(RunArgs):
+    """One flow-policy training run."""
 
-    data: list[Path]
-    out: Path
     config: FlowConfig
-    seed: int = 0
-    val_fraction: float = 0.1
-    resume: bool = False
-    threads: int = 2
-    cache_dir: Path | None = None
-    progress: bool = True
     max_val: int = 512
 
 
@@ -65,16 +55,12 @@ def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) 
 
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) a flow policy; returns the final metrics (also written to ``out/metrics.json``)."""
-    torch.set_num_threads(args.threads)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    args.seed_everything()
     cfg, out = args.config, args.out
     ds = open_dataset(args.data)
     train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
-    cache = args.cache_dir or (out / "cache")
-    tr = build_samples(ds, train_eps, cfg, cache, args.progress)
-    va = build_samples(ds, val_eps, cfg, cache, args.progress, stride=VAL_STRIDE) if val_eps else None
+    tr = build_samples(ds, train_eps, cfg, args.cache, args.progress)
+    va = build_samples(ds, val_eps, cfg, args.cache, args.progress, stride=VAL_STRIDE) if val_eps else None
     if will_resume(out, args.resume):
         policy = P.load(out)
     else:

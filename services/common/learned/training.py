@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,6 +39,33 @@ class OptimConfig:
     schedule: str = "cosine"  # "cosine" or "linear" (decay to 0 over all steps)
     freeze_vision: bool = False
     grad_clip: float = 1.0
+
+
+@dataclass(kw_only=True)
+class RunArgs:
+    """What every training run takes besides its recipe: the datasets (read as one), the output directory (the
+    checkpoint, ``metrics.json``, ``train_state.pt``), the seed, the validation share, resume, threads, the tile
+    cache (default ``out/cache``) and the progress bar."""
+
+    data: list[Path]
+    out: Path
+    seed: int = 0
+    val_fraction: float = 0.1
+    resume: bool = False
+    threads: int = 2
+    cache_dir: Path | None = None
+    progress: bool = True
+
+    @property
+    def cache(self) -> Path:
+        return self.cache_dir or self.out / "cache"
+
+    def seed_everything(self) -> None:
+        """torch's threads, and Python's, numpy's and torch's generators seeded."""
+        torch.set_num_threads(self.threads)
+        random.seed(self.seed)
+        np.random.seed(self.seed)
+        torch.manual_seed(self.seed)
 
 
 def lr_factor(cfg: OptimConfig, total: int) -> Callable[[int], float]:

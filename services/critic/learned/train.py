@@ -8,16 +8,14 @@ the label config and L_max^g per subtask), ``metrics.json`` (per-epoch history) 
 from __future__ import annotations
 
 import dataclasses
-import random
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
 from services.critic.learned import data as D
 from services.critic.learned import model as M
 from services.critic.learned.decoding import DecodeConfig, predict
@@ -27,23 +25,17 @@ from trisystem.dataset.reader import open_dataset
 from trisystem.progress import TAU_SUCC
 
 
-@dataclass
-class TrainArgs:
-    """One training run: recipe (with overrides), data, output, seed and the run's knobs."""
+@dataclass(kw_only=True)
+class TrainArgs(RunArgs):
+    """One Critic training run: the recipe (with overrides), the label source and settings, and its knobs."""
 
-    data: list[Path]
-    out: Path
     recipe: M.Recipe
-    seed: int = 0
     source: str = "gt"
     labels: LabelConfig = field(default_factory=LabelConfig)
     val_fraction: float = 0.15
-    resume: bool = False
     threads: int = 1
     aci_oversample: int = 4  # <aci> frames are rare (20 per accident): repeat them in each epoch
     max_val_frames: int = 800
-    cache_dir: Path | None = None
-    progress: bool = True
 
 
 def loss_fn(critic: M.CriticModel, logits: torch.Tensor, targets: torch.Tensor, bin_sigma: float) -> torch.Tensor:
@@ -115,10 +107,7 @@ def validate(critic: M.CriticModel, fs: D.FrameSet, rows: np.ndarray, batch: int
 
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) a Critic; returns the final metrics (also written to ``out/metrics.json``)."""
-    torch.set_num_threads(args.threads)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    args.seed_everything()
     out = args.out
     ds = open_dataset(args.data)
     train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
@@ -126,12 +115,11 @@ def train(args: TrainArgs) -> dict[str, Any]:
     segs = D.episode_segments(ds, args.source, args.labels)
     labels = D.label_episodes(ds, segs, lmax, args.labels)
     cfg = args.recipe.train
-    cache = args.cache_dir or (out / "cache")
     tr_labels = [el for el in labels if el.index in set(train_eps)]
     va_labels = [el for el in labels if el.index in set(val_eps)]
-    train_fs = D.build_frame_set(ds, tr_labels, cfg.frame_stride, args.recipe, cache, args.progress,
+    train_fs = D.build_frame_set(ds, tr_labels, cfg.frame_stride, args.recipe, args.cache, args.progress,
                                  cfg.other_stride)
-    val_fs = D.build_frame_set(ds, va_labels, max(1, cfg.frame_stride), args.recipe, cache, args.progress,
+    val_fs = D.build_frame_set(ds, va_labels, max(1, cfg.frame_stride), args.recipe, args.cache, args.progress,
                                cfg.other_stride) if va_labels else None
 
     critic = M.load(out) if will_resume(out, args.resume) else M.build(args.recipe, seed=args.seed)
