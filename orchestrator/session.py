@@ -207,6 +207,7 @@ class Session:
             raise _EpisodeOver("failed", f"the agent could not start the episode: {report.detail}")
         self._resume_at = self._obs_count + 1
         await self._until(lambda: self._obs_count >= self._resume_at)  # the Brain must see the new scene
+        self.tally.scene_ready = True  # the twin's account counts from this observation on
         self.epoch = max(self.epoch, self.link.epoch)
         self._bump_epoch("episode start")  # this episode's first epoch, above the agent's floor
 

@@ -30,12 +30,14 @@ class EpisodeTally:
     no_plans: int = 0  # Brain answers refused as no plan
     degraded: list[dict[str, Any]] = field(default_factory=list)
     twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool] | None = None
+    scene_ready: bool = False  # the robot reported this episode's scene laid out
 
     def twin_change(self, truth: common_pb2.PrivilegedTruth) -> dict[str, Any] | None:
         """The twin's own account when it changed since the last observation (goals met, objects fallen, task
-        success), as a ``twin`` trace record's fields; None when nothing changed."""
+        success), as a ``twin`` trace record's fields; None when nothing changed, or before this episode's scene
+        (an observation of the previous one can still arrive)."""
         seen = (tuple(truth.completed_subtasks), tuple(truth.fallen_objects), bool(truth.task_success))
-        if seen == self.twin_seen:
+        if not self.scene_ready or seen == self.twin_seen:
             return None
         self.twin_seen = seen
         return {"completed": list(seen[0]), "fallen": list(seen[1]), "success": seen[2], "sim_time": truth.sim_time}
