@@ -44,7 +44,7 @@ stage_critic() {
 
 PAPER=${PAPER:-data/paper}
 stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single baseline's (the instruction only)
-  local args=(--data "$PAPER/a" "$PAPER/b" --epochs 8 --frame-stride 3 --seed 0 --threads 2 --cache "$DATA/flow-cache")
+  local args=(--data "$PAPER/a" "$PAPER/b" --seed 0 --threads 2 --cache "$DATA/flow-cache")  # the recipe's defaults
   $T cerebellum train "${args[@]}" --out "$DATA/cerebellum/flow"
   $T cerebellum train "${args[@]}" --phrasing instruction --out "$DATA/cerebellum/single"
   $T cerebellum eval --checkpoint "$DATA/cerebellum/flow" --scenario ordered scattered --episodes 20 \

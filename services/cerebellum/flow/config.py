@@ -17,11 +17,11 @@ PHRASINGS = ("plain", "arm_explicit", "instruction")
 class FlowTrainConfig(OptimConfig):
     """The toolkit's optimizer and schedule, and which demonstration frames become samples."""
 
-    lr: float = 3e-4
+    lr: float = 5e-4
     weight_decay: float = 1e-4
     epochs: int = 6
     batch_size: int = 64
-    frame_stride: int = 2  # every n-th frame starts a sample (neighbours are near duplicates)
+    frame_stride: int = 3  # every n-th frame starts a sample (neighbours are near duplicates)
     source: str = "auto"  # subtask labels: "auto" (the annotation pipeline, the paper's) or "gt" (the twin's truth)
     # the prompt: the subtask as labelled ("plain"), its arm-explicit phrasing, or the global instruction (Single)
     phrasing: str = "plain"
