@@ -20,7 +20,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "orchestrator": ("orchestrator.cli", "run the orchestrator service (agent link, scheduling, panel)"),
     "agent": ("robot_agent.cli", "run the robot agent (twin or hardware)"),
     "brain": ("services.brain.cli", "train, evaluate and export the learned Brain"),
-    "critic": ("services.critic.cli", "train, evaluate and calibrate the Critic"),
+    "critic": ("trisystem.evaluation.critic", "train, evaluate, calibrate, export the Critic; its closed loop"),
     "cerebellum": ("trisystem.evaluation.cerebellum", "train, evaluate in closed loop, export the learned Cerebellum"),
     "annotate": ("annotation.cli", "automated subtask annotation: train retrieval, annotate, evaluate"),
     "eval": ("trisystem.evaluation.cli", "closed-loop evaluation through the stack, scored from the twin"),

@@ -1,4 +1,5 @@
-"""``trisystem critic train | eval | calibrate``: the learned Critic's offline commands."""
+"""``trisystem critic train | eval | calibrate | export``: the learned Critic's offline commands (the ``critic``
+group itself, with ``closed-loop``, is ``trisystem.evaluation.critic``)."""
 
 from __future__ import annotations
 
@@ -71,9 +72,8 @@ def _export_arguments(p: argparse.ArgumentParser) -> None:
     add_arguments(p)
 
 
-def register(parser: argparse.ArgumentParser, name: str) -> None:
-    """Add the ``critic`` subcommands to ``parser``."""
-    sub = parser.add_subparsers(dest="critic_command", metavar="SUBCOMMAND")
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add the Critic's offline subcommands (train, eval, calibrate, export) to ``sub``."""
 
     t = sub.add_parser("train", help="train a Critic on a recorded dataset")
     t.add_argument("--recipe", choices=("tiny", "base"), default="tiny")

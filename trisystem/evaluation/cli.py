@@ -21,9 +21,10 @@ def add_episode_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
-def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None, tuple[str, ...]]]) -> int:
-    """Run the episodes ``args`` name with ``backends`` ({service: (backend, options)}), write and print the
-    table."""
+def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None, tuple[str, ...]]],
+                 orchestrator_args: tuple[str, ...] = ()) -> int:
+    """Run the episodes ``args`` name with ``backends`` ({service: (backend, options)}) and extra orchestrator
+    options, write and print the table."""
     from trisystem.evaluation import closed_loop
     from trisystem.launcher import StackConfig, free_ports
 
@@ -32,7 +33,8 @@ def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None,
                          critic_port=critic, robot_id="eval-0",
                          brain_backend=backends["brain"][0] or "oracle", brain_options=backends["brain"][1],
                          cerebellum_backend=backends["cerebellum"][0], cerebellum_options=backends["cerebellum"][1],
-                         critic_backend=backends["critic"][0], critic_options=backends["critic"][1])
+                         critic_backend=backends["critic"][0], critic_options=backends["critic"][1],
+                         orchestrator_args=orchestrator_args)
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     outcomes = closed_loop.run(config, args.scenario, seeds, mode=args.mode, time_limit_s=args.time_limit,
                                progress=not args.quiet)
@@ -40,7 +42,7 @@ def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None,
         "backends": {"brain": config.brain_backend, "cerebellum": config.cerebellum()[0],
                      "critic": config.critic()[0]},
         "options": {k: list(v[1]) for k, v in backends.items()}, "mode": args.mode, "seeds": seeds,
-        "time_limit_s": args.time_limit, "clock": "wall"})
+        "orchestrator_args": list(orchestrator_args), "time_limit_s": args.time_limit, "clock": "wall"})
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
     print(json.dumps(doc["table"], indent=2))

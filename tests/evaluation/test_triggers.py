@@ -1,0 +1,41 @@
+"""Triggers audited against the twin's account, and ``trisystem critic closed-loop`` on one short episode."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from trisystem import cli, vocabulary
+from trisystem.evaluation.triggers import audit
+
+VOCAB = vocabulary.load()
+G = [s.text for s in VOCAB.subtasks]
+
+
+def test_false_completions_and_false_aci_are_told_from_the_twin(tmp_path: Path) -> None:
+    trace = [
+        {"type": "twin", "completed": [], "fallen": [], "success": False, "sim_time": 0.0},
+        {"type": "trigger", "trigger": "completed", "subtask": G[0], "sim_time": 2.0},  # not done yet: false
+        {"type": "twin", "completed": [G[0]], "fallen": [], "success": False, "sim_time": 3.0},
+        {"type": "trigger", "trigger": "completed", "subtask": G[0], "sim_time": 3.1},  # done: true
+        {"type": "trigger", "trigger": "anomaly", "subtask": G[1], "sim_time": 4.0},  # nothing fell: false
+        {"type": "twin", "completed": [G[0]], "fallen": ["cup_a"], "success": False, "sim_time": 6.0},
+        {"type": "trigger", "trigger": "anomaly", "subtask": G[1], "sim_time": 5.6},  # the push, seen early: true
+        {"type": "verdict", "value": -0.5, "sim_time": 1.0},
+    ]
+    (tmp_path / "trace.jsonl").write_text("\n".join(json.dumps(r) for r in trace) + "\n")
+    a = audit(tmp_path, G[:3] + [G[3]])
+    assert [m["false"] for m in a["triggers"]] == [True, False, True, False]
+    assert (a["false_completions"], a["false_aci"], a["falls"]) == (1, 1, [6.0])
+    assert a["brain_call_minimum"] == 1 + 4 + 1 and a["values"] == [(1.0, -0.5)]
+
+
+def test_closed_loop_writes_the_audit_and_the_timelines(tmp_path: Path) -> None:
+    out = tmp_path / "closed.json"
+    assert cli.main(["critic", "closed-loop", "--scenario", "ordered", "--episodes", "1", "--time-limit", "8",
+                     "--json", str(out), "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["backends"] == {"brain": "oracle", "cerebellum": "scripted", "critic": "florence2"}
+    row = doc["critic"]["per_episode"][0]
+    assert row["brain_call_minimum"] == 4 and row["brain_calls"] >= 1
+    assert "false_completions_per_episode" in doc["critic"] and (tmp_path / "closed.png").stat().st_size > 1000
