@@ -202,6 +202,14 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     done = recorded_pairs(out) if resume else set()
     plan = [(sc, seed) for sc in scenarios for seed in range(seed_start, seed_start + episodes)
             if (sc, seed) not in done]
+    if done and plan:
+        from trisystem.dataset.writeback import drop_columns, written_back
+
+        labels = written_back(out)
+        if labels:  # new data files could not hold them: dropped, to be annotated again once the set is complete
+            drop_columns(out, labels)
+            print(f"dropped the written-back columns {labels} of {out} before appending; annotate it again",
+                  file=sys.stderr)
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
     episode_config = _episode_config(max_steps)

@@ -13,7 +13,7 @@ import pytest
 from trisystem import vocabulary
 from trisystem.dataset.columns import INFO_PATH, NO_SUBTASK_INDEX, STATS_PATH, TASKS_PATH, DatasetConfig, subtask_index
 from trisystem.dataset.reader import LeRobotDataset
-from trisystem.dataset.writeback import write_frame_columns, write_subtask_labels
+from trisystem.dataset.writeback import drop_columns, write_frame_columns, write_subtask_labels, written_back
 from trisystem.dataset.writer import DatasetWriter
 
 VOCAB = vocabulary.load()
@@ -248,3 +248,27 @@ def test_real_twin_frames_round_trip(tmp_path):
     for c in spec.cameras:
         err = np.abs(ep.video(c).astype(np.int16) - np.stack(frames[c]))
         assert err.mean() < 3.0, (c, err.mean())  # crf 18: ~1-2.5 levels of 255, by how textured the view is
+
+
+def test_written_back_columns_are_dropped_before_an_append(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, DatasetConfig(image_size=32)) as w:
+        w.begin_episode()
+        for t in range(4):
+            w.add_frame(np.zeros(14), np.zeros(14), {c: _frame(t, k, 32) for k, c in enumerate(CAMS)},
+                        subtask=VOCAB.subtasks[0].text)
+        w.end_episode(scenario="x", seed=0)
+    write_subtask_labels(root, "auto", {0: [VOCAB.subtasks[0].text] * 4})
+    assert written_back(root) == ["subtask_auto", "subtask_index_auto"]
+    with pytest.raises(ValueError, match="written-back columns"):
+        DatasetWriter(root, append=True)
+    drop_columns(root, written_back(root))
+    assert written_back(root) == [] and "subtask_auto" not in pq.read_table(LeRobotDataset(root).data_files()[0]
+                                                                              ).column_names
+    with DatasetWriter(root, append=True) as w:
+        w.begin_episode()
+        w.add_frame(np.zeros(14), np.zeros(14), {c: _frame(0, k, 32) for k, c in enumerate(CAMS)})
+        w.end_episode(scenario="x", seed=1)
+    assert LeRobotDataset(root).num_episodes == 2
+    with pytest.raises(ValueError, match="recorded"):
+        drop_columns(root, ["subtask_gt"])

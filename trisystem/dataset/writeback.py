@@ -1,4 +1,5 @@
-"""Per-frame columns added to a recorded dataset after the fact: the annotation pipeline's subtask labels."""
+"""Per-frame columns added to a recorded dataset after the fact (the annotation pipeline's subtask labels), and
+their removal before more episodes are appended (the new data files could not hold them)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from trisystem.dataset.columns import (
     GT_SOURCE,
     INFO_PATH,
     LEROBOT_COLUMNS,
+    DatasetConfig,
+    feature_spec,
     subtask_columns,
     subtask_index,
     write_json_atomic,
@@ -82,3 +85,30 @@ def write_subtask_labels(root: str | Path, source: str, labels: Mapping[int, Seq
     write_frame_columns(root, {text_col: {ep: list(seq) for ep, seq in labels.items()}, index_col: indices},
                         {text_col: "string", index_col: "int64"})
     return text_col, index_col
+
+
+def written_back(root: str | Path) -> list[str]:
+    """The columns written back into a dataset after recording (labels of a pipeline), by name."""
+    ds = LeRobotDataset(root)
+    recorded = set(feature_spec(DatasetConfig(cameras=ds.cameras)))
+    return sorted(n for n in ds.info["features"] if n not in recorded)
+
+
+def drop_columns(root: str | Path, names: Sequence[str]) -> None:
+    """Remove written-back columns from every data file and from ``meta/info.json`` (each file rewritten to a
+    temporary file and renamed); the recorded columns cannot be dropped."""
+    root = Path(root)
+    ds = LeRobotDataset(root)
+    for name in names:
+        if name in LEROBOT_COLUMNS or name in GT_COLUMNS or name.endswith("_gt"):
+            raise ValueError(f"column {name!r} is recorded, not written back, and cannot be dropped")
+    for path in ds.data_files():
+        table = pq.read_table(path)
+        kept = table.drop_columns([n for n in names if n in table.column_names])
+        tmp = path.with_suffix(".parquet.tmp")
+        pq.write_table(kept, tmp)
+        os.replace(tmp, path)
+    info = ds.info
+    for name in names:
+        info["features"].pop(name, None)
+    write_json_atomic(root / INFO_PATH, info)
