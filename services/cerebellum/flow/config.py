@@ -19,7 +19,7 @@ class FlowTrainConfig(OptimConfig):
 
     lr: float = 5e-4
     weight_decay: float = 1e-4
-    epochs: int = 6
+    epochs: int = 4
     batch_size: int = 64
     frame_stride: int = 3  # every n-th frame starts a sample (neighbours are near duplicates)
     source: str = "auto"  # subtask labels: "auto" (the annotation pipeline, the paper's) or "gt" (the twin's truth)
