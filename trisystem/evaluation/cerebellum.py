@@ -47,7 +47,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from trisystem.evaluation.cli import run_episodes
 
-    options = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()
+    options = ((f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()) + tuple(args.option)
     return run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options),
                                "critic": (args.critic, ())})
 
@@ -98,6 +98,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     e = sub.add_parser("eval", help="closed-loop episodes with the policy as System One (oracle Brain)")
     e.add_argument("--checkpoint", default="", help="default: models/cerebellum/flow")
     e.add_argument("--critic", default="oracle", help="Critic backend: oracle (default) or florence2")
+    e.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="flow backend option, e.g. noise_scale=0")
     add_episode_arguments(e)
     e.set_defaults(func=_eval)
 

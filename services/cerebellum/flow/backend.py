@@ -30,12 +30,15 @@ class FlowOptions(BackendOptions):
     checkpoint: str = ""  # a directory written by ``trisystem cerebellum train``; "" = models/cerebellum/flow
     threads: int = 1
     steps: int = 0  # Euler steps K; 0 = the checkpoint's
+    # the sampler's temperature: the initial noise is scaled by it (1 is pi0's sampling; 0 integrates from the
+    # prior's mean, one deterministic chunk per observation)
+    noise_scale: float = 1.0
     image_size: int = 224  # the camera frames the robot sends; the policy resizes them to its views
 
     def __post_init__(self) -> None:
-        if self.threads < 1 or self.steps < 0 or self.image_size < 1:
-            raise ValueError(f"options threads={self.threads}, steps={self.steps}, image_size={self.image_size} "
-                             "must be positive (steps may be 0: the checkpoint's)")
+        if self.threads < 1 or self.steps < 0 or self.image_size < 1 or self.noise_scale < 0:
+            raise ValueError(f"options threads={self.threads}, steps={self.steps}, image_size={self.image_size}, "
+                             f"noise_scale={self.noise_scale} must be positive (steps and noise_scale may be 0)")
 
 
 class FlowCerebellum(CerebellumBackend):
@@ -80,6 +83,7 @@ class FlowCerebellum(CerebellumBackend):
                     image_size=self.options.image_size, state_dim=c.state_dim, action_dim=c.action_dim,
                     horizon=c.horizon, task=self.vocab.task,
                     extra={"view_size": str(c.views.view_size), "steps": str(self.steps),
+                           "noise_scale": str(self.options.noise_scale),
                            "parameters": str(p.num_parameters()), "phrasing": c.train.phrasing,
                            "labels": c.train.source, "checkpoint": str(self.path)})
 
@@ -94,7 +98,7 @@ class FlowCerebellum(CerebellumBackend):
                 raise ValueError(f"horizon {i.horizon} asked; this policy predicts chunks of at most {h} steps")
         tiles = np.stack([p.config.views.tile(i.obs.images) for i in items])
         states = np.stack([np.asarray(i.obs.state, np.float32) for i in items])
-        noise = torch.stack([torch.randn(h * p.config.action_dim, generator=torch.Generator().manual_seed(i.seed))
-                             for i in items])
+        noise = self.options.noise_scale * torch.stack(
+            [torch.randn(h * p.config.action_dim, generator=torch.Generator().manual_seed(i.seed)) for i in items])
         chunks = p.predict(tiles, states, [i.subtask for i in items], noise, self.steps)
         return [c[: i.horizon] for c, i in zip(chunks, items, strict=True)]
