@@ -15,7 +15,7 @@ from services.brain.learned import model as M
 from services.brain.learned.data import KINDS, Samples, build_samples
 from services.brain.learned.decoding import plan
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
 from trisystem import vocabulary
 from trisystem.dataset.reader import open_dataset
 
@@ -67,11 +67,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     brain = M.load(out) if will_resume(out, args.resume) else M.build(args.recipe, seed=args.seed)
     instruction = vocabulary.load().instruction
     tgt = targets(brain, [m.target for m in tr.moments])
-    val_rows = None
-    if va is not None:
-        vr = np.arange(len(va))
-        val_rows = vr if len(vr) <= args.max_val else np.sort(
-            np.random.default_rng(args.seed).choice(vr, args.max_val, replace=False))
+    val_rows = validation_rows(len(va), args.max_val, args.seed) if va is not None else None
 
     def batch_loss(rows: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         tiles = tr.tiles[rows]

@@ -16,7 +16,7 @@ from services.cerebellum.flow.data import Samples, build_samples
 from services.cerebellum.flow.model import FlowPolicy
 from services.cerebellum.flow.processor import Normalizer, TextTable
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
 from trisystem.dataset.reader import open_dataset
 
 VAL_STRIDE = 10  # validation frames: every 10th kept frame of the held-out episodes
@@ -69,11 +69,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     targets = torch.from_numpy(norm.target(tr.chunk, tr.state))
     states = torch.from_numpy(norm.state(tr.state))
     prompts = policy.texts(tr.prompt)
-    val_rows = None
-    if va is not None:
-        vr = np.arange(len(va))
-        val_rows = vr if len(vr) <= args.max_val else np.sort(
-            np.random.default_rng(args.seed).choice(vr, args.max_val, replace=False))
+    val_rows = validation_rows(len(va), args.max_val, args.seed) if va is not None else None
 
     def batch_loss(rows: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         tiles = np.asarray(tr.tiles[rows])

@@ -93,6 +93,12 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], l
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 
+def validation_rows(n: int, at_most: int, seed: int) -> np.ndarray:
+    """The validation samples a run scores every epoch: all ``n``, or a seeded sorted draw of ``at_most``."""
+    rows = np.arange(n)
+    return rows if n <= at_most else np.sort(np.random.default_rng(seed).choice(rows, at_most, replace=False))
+
+
 def will_resume(out: Path, resume: bool) -> bool:
     """Whether a run asked to resume finds a state to resume from (else it starts afresh)."""
     return resume and (out / STATE_FILE).exists()

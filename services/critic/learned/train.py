@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from services.common.learned.tiles import augment
-from services.common.learned.training import Loop, RunArgs, split_episodes, will_resume
+from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
 from services.critic.learned import data as D
 from services.critic.learned import model as M
 from services.critic.learned.decoding import DecodeConfig, predict
@@ -126,11 +126,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     base = np.arange(len(train_fs))
     aci_rows = base[train_fs.aci]
     epoch_rows = np.concatenate([base] + [aci_rows] * max(0, args.aci_oversample - 1))
-    val_rows = None
-    if val_fs is not None:
-        vr = np.arange(len(val_fs))
-        val_rows = vr if len(vr) <= args.max_val_frames else np.sort(
-            np.random.default_rng(args.seed).choice(vr, args.max_val_frames, replace=False))
+    val_rows = validation_rows(len(val_fs), args.max_val_frames, args.seed) if val_fs is not None else None
     meta = {"labels": dataclasses.asdict(args.labels), "lmax": lmax, "source": args.source, "seed": args.seed,
             "data": [str(d) for d in args.data], "train_episodes": train_eps, "val_episodes": val_eps}
 
