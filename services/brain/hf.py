@@ -1,6 +1,6 @@
 """The ``hf`` Brain backend: any transformers image-text-to-text model from a local directory
 (``AutoProcessor`` + ``AutoModelForImageTextToText``, no ``trust_remote_code``), asked through its chat template
-(or, for a processor that has none, such as PaliGemma's, with the plain prompt).
+(or, for a processor that has none, with the plain prompt: such a processor places the image tokens itself).
 
 The cameras go as several images (one per camera) or as one image of the views tiled side by side; the prompt is
 a template over the instruction and the memory (the paper's by default). The model's free text is mapped onto the
@@ -136,7 +136,7 @@ class HFBrain(BrainBackend):
             content = [*({"type": "image"} for _ in images), {"type": "text", "text": text}]
             prompt = self.processor.apply_chat_template([{"role": "user", "content": content}],
                                                         add_generation_prompt=True)
-        else:  # a processor without a chat template (PaliGemma's) places the image tokens itself
+        else:  # a processor without a chat template places the image tokens itself
             prompt = text
         inputs = self.processor(text=[prompt], images=images, return_tensors="pt")
         with torch.inference_mode():

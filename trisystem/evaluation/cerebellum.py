@@ -48,8 +48,8 @@ def _eval(args: argparse.Namespace) -> int:
     from trisystem.evaluation.cli import run_episodes
 
     options = ((f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()) + tuple(args.option)
-    return run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options),
-                               "critic": (args.critic, ())})
+    run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options), "critic": (args.critic, ())})
+    return 0
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -22,9 +22,9 @@ def add_episode_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None, tuple[str, ...]]],
-                 orchestrator_args: tuple[str, ...] = ()) -> int:
+                 orchestrator_args: tuple[str, ...] = ()) -> dict:
     """Run the episodes ``args`` name with ``backends`` ({service: (backend, options)}) and extra orchestrator
-    options, write and print the table."""
+    options; write the report to ``--json``, print its table and return it."""
     from trisystem.evaluation import closed_loop
     from trisystem.launcher import StackConfig, free_ports
 
@@ -46,13 +46,14 @@ def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None,
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
     print(json.dumps(doc["table"], indent=2))
-    return 0
+    return doc
 
 
 def _episodes(args: argparse.Namespace) -> int:
-    return run_episodes(args, {"brain": (args.brain, tuple(args.brain_option)),
+    run_episodes(args, {"brain": (args.brain, tuple(args.brain_option)),
                                "cerebellum": (args.cerebellum, tuple(args.cerebellum_option)),
                                "critic": (args.critic, tuple(args.critic_option))})
+    return 0
 
 
 def register(parser: argparse.ArgumentParser, name: str) -> None:

@@ -18,9 +18,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from trisystem.evaluation.triggers import audit, plot
 
     options = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()
-    run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("scripted", ()), "critic": ("florence2", options)},
-                 orchestrator_args=tuple(shlex.split(args.orchestrator)))
-    doc = json.loads(Path(args.json).read_text())
+    backends = {"brain": ("oracle", ()), "cerebellum": ("scripted", ()), "critic": ("florence2", options)}
+    doc = run_episodes(args, backends, orchestrator_args=tuple(shlex.split(args.orchestrator)))
     rows = []
     for ep in doc["episodes"]:
         a = audit(Path(ep["run_dir"]), ep["required"])
