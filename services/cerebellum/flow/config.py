@@ -11,6 +11,7 @@ from services.common.learned.training import OptimConfig
 from trisystem.views import TABLE_CROPS, check_box
 
 PHRASINGS = ("plain", "arm_explicit", "instruction")
+PREDICTS = ("velocity", "chunk")
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class FlowConfig:
     blocks: int = 3
     horizon: int = 20
     steps: int = 10
+    predict: str = "chunk"  # what the network outputs: the velocity (pi0's) or the clean chunk (model.py says why)
     state_dim: int = 14
     action_dim: int = 14
     train: FlowTrainConfig = field(default_factory=FlowTrainConfig)
@@ -58,6 +60,8 @@ class FlowConfig:
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.steps < 1:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon} and {self.steps}")
+        if self.predict not in PREDICTS:
+            raise ValueError(f"predict must be one of {PREDICTS}, got {self.predict!r}")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -70,6 +74,7 @@ class FlowConfig:
                                 crops={c: check_box(b) for c, b in v.get("crops", {}).items()})
         raw["channels"] = tuple(raw["channels"])
         raw["train"] = FlowTrainConfig(**raw["train"])
+        raw.setdefault("predict", "velocity")  # checkpoints written before the switch predicted the velocity
         return FlowConfig(**raw)
 
 

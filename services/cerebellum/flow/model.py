@@ -2,6 +2,12 @@
 trained to carry Gaussian noise (tau = 0) to the demonstrated chunk (tau = 1) along straight lines, and sampled by
 integrating it from noise in ``steps`` Euler steps.
 
+The network either outputs the velocity itself (``predict="velocity"``, pi0's) or the clean chunk x1_hat, from
+which the velocity is (x1_hat - x_tau) / (1 - tau) (``predict="chunk"``). The two define the same flow; they
+differ in what a finite network leaves behind. A velocity net must cancel the prior's noise exactly, and what it
+misses stays in the sampled chunk as step-to-step jitter (measured: 0.117 rad per step against the
+demonstrations' 0.005). With the chunk predicted, the last Euler step lands on the network's own output.
+
 The condition c: each camera view through one conv encoder (weights shared across views) ending in
 ``keypoints`` spatial-softmax keypoints (image coordinates, the usual visuomotor feature), the normalized 14-D
 joint state, and the subtask's sentence embedding (``services.common.learned.text``) projected down. The velocity
@@ -102,23 +108,32 @@ class FlowPolicy(nn.Module):
         feats = self.encoder(views).reshape(b, -1)
         return self.cond(torch.cat([feats, state, self.text(text)], dim=-1))
 
-    def velocity(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """v(x_tau, tau | c) for flattened chunks x (B, H * A)."""
+    def head(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The network's output at flattened chunks x (B, H * A): the velocity or the clean chunk (``predict``)."""
         c = cond + self.time(time_features(tau, 64))
         h = self.inp(x)
         for block in self.blocks:
             h = block(h, c)
         return self.out(h)
 
+    def velocity(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """v(x_tau, tau | c) for flattened chunks x (B, H * A), tau < 1."""
+        out = self.head(x, tau, cond)
+        if self.config.predict == "velocity":
+            return out
+        return (out - x) / (1 - tau[:, None])
+
     def loss(self, cond: torch.Tensor, target: torch.Tensor, generator: torch.Generator | None = None
              ) -> torch.Tensor:
         """Conditional flow matching on normalized target chunks (B, H, A): x_tau = (1 - tau) noise + tau target,
-        regressed velocity target - noise; tau drawn from Beta(1.5, 1) (more weight near the data end)."""
+        regressed on the velocity target - noise, or on the target itself (``predict``); tau drawn from Beta(1.5, 1)
+        (more weight near the data end)."""
         x1 = target.reshape(len(target), -1)
         x0 = torch.randn(x1.shape, generator=generator)
         tau = torch.distributions.Beta(1.5, 1.0).sample((len(x1),))
         xt = (1 - tau[:, None]) * x0 + tau[:, None] * x1
-        return nn.functional.mse_loss(self.velocity(xt, tau, cond), x1 - x0)
+        goal = x1 - x0 if self.config.predict == "velocity" else x1
+        return nn.functional.mse_loss(self.head(xt, tau, cond), goal)
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
