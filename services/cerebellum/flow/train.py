@@ -32,8 +32,10 @@ class TrainArgs(RunArgs):
 
 def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) -> dict[str, float]:
     """Sampled chunks against the demonstrated ones on ``rows``: mean absolute joint error (rad; grippers in
-    their normalized opening) at the first step and over the chunk, and the flow loss."""
-    errs_first, errs_all, losses = [], [], []
+    their normalized opening) at the first step and over the chunk, the mean change from one step of a sampled
+    chunk to the next (the demonstrations' own is ``demo_step_change``: what is above it is jitter), and the flow
+    loss."""
+    errs_first, errs_all, changes, demo_changes, losses = [], [], [], [], []
     g = torch.Generator().manual_seed(seed)
     chunk = policy.config.horizon * policy.config.action_dim
     for start in range(0, len(rows), 128):
@@ -43,6 +45,8 @@ def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) 
         err = np.abs(pred - s.chunk[r])
         errs_first.append(err[:, 0].mean(1))
         errs_all.append(err.mean((1, 2)))
+        changes.append(np.abs(np.diff(pred, axis=1)).mean((1, 2)))
+        demo_changes.append(np.abs(np.diff(s.chunk[r], axis=1)).mean((1, 2)))
         with torch.no_grad():
             cond = policy.net.condition(torch.from_numpy(np.asarray(s.tiles[r])),
                                         torch.from_numpy(policy.normalizer.state(s.state[r])),
@@ -50,7 +54,9 @@ def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) 
             target = torch.from_numpy(policy.normalizer.target(s.chunk[r], s.state[r]))
             losses.append(float(policy.net.loss(cond, target, g)) * len(r))
     return {"first_step_mae": float(np.concatenate(errs_first).mean()),
-            "chunk_mae": float(np.concatenate(errs_all).mean()), "flow_loss": float(sum(losses) / len(rows))}
+            "chunk_mae": float(np.concatenate(errs_all).mean()), "step_change": float(np.concatenate(changes).mean()),
+            "demo_step_change": float(np.concatenate(demo_changes).mean()),
+            "flow_loss": float(sum(losses) / len(rows))}
 
 
 def train(args: TrainArgs) -> dict[str, Any]:
