@@ -19,7 +19,7 @@ from orchestrator.clients import Deadlines, Endpoints
 from orchestrator.http import create_app
 from orchestrator.scheduler import SchedulerConfig
 from orchestrator.service import Orchestrator, OrchestratorConfig
-from orchestrator.session import SessionConfig
+from orchestrator.session_config import CHARGES, SessionConfig
 from trisystem import defaults
 from trisystem.progress import N_STAG, TAU_SUCC
 
@@ -53,6 +53,14 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--low-water", type=int, default=SessionConfig.low_water,
                         help="request a chunk when the agent holds fewer actions")
     parser.add_argument("--horizon", type=int, default=0, help="chunk length H (0: the Cerebellum's default)")
+    parser.add_argument("--critic-every", type=int, default=SessionConfig.critic_every,
+                        help="simulated clock (lockstep agents): the Critic judges every n-th control tick's frame")
+    parser.add_argument("--charge", default=SessionConfig.charge, choices=CHARGES,
+                        help="simulated clock: ticks a Brain or Cerebellum answer costs: zero, or its measured model "
+                        "time (the trace then depends on the machine's load)")
+    parser.add_argument("--end-after-success", type=float, default=None, metavar="S",
+                        help="evaluation only: end an episode once the twin has shown the task done for S seconds "
+                        "of its time (off by default)")
     parser.add_argument("--plan-deadline", type=float, default=Deadlines.plan, help="Brain.Plan deadline, s")
     parser.add_argument("--act-deadline", type=float, default=Deadlines.act, help="Cerebellum.Act deadline, s")
     parser.add_argument("--evaluate-deadline", type=float, default=Deadlines.evaluate,
@@ -80,7 +88,8 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
                                   n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks,
                                   aci_confirm=args.aci_confirm, aci_window=args.aci_window),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
-                              horizon=args.horizon),
+                              horizon=args.horizon, critic_every=args.critic_every, charge=args.charge,
+                              end_after_success_s=args.end_after_success),
         reports=not args.no_report,
     )
 

@@ -110,9 +110,11 @@ class ModelClients:
                                 lambda t: self._brain.Plan(request, timeout=t))
 
     async def act(self, observation: common_pb2.Observation, subtask: str, epoch: int, *, robot: str,
-                  horizon: int = 0) -> Timed[common_pb2.ActionChunk]:
-        """A <- Cerebellum(O_t, s_t, g_t) for plan ``epoch``; ``horizon`` 0 is the server's default H."""
-        request = cerebellum_pb2.ActRequest(observation=observation, subtask=subtask, epoch=epoch, horizon=horizon)
+                  horizon: int = 0, sample_seed: int = 0) -> Timed[common_pb2.ActionChunk]:
+        """A <- Cerebellum(O_t, s_t, g_t) for plan ``epoch``; ``horizon`` 0 is the server's default H;
+        ``sample_seed`` 0 lets the server seed a sampling policy's noise from the request."""
+        request = cerebellum_pb2.ActRequest(observation=observation, subtask=subtask, epoch=epoch, horizon=horizon,
+                                            sample_seed=sample_seed)
         return await self._call("cerebellum", "Act", robot, self.deadlines.act,
                                 lambda t: self._cerebellum.Act(request, timeout=t))
 

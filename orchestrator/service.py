@@ -27,9 +27,11 @@ from orchestrator import metrics
 from orchestrator.clients import MAX_MESSAGE_BYTES, Deadlines, Endpoints, ModelClients
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
+from orchestrator.lockstep import LockstepSession
 from orchestrator.recorder import FrameSink, RunRecorder
 from orchestrator.scheduler import Scheduler, SchedulerConfig
-from orchestrator.session import HEAD_CAMERA, Session, SessionConfig
+from orchestrator.session import HEAD_CAMERA, Session
+from orchestrator.session_config import SessionConfig
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from trisystem import codec, defaults, vocabulary
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
@@ -121,8 +123,8 @@ class Orchestrator:
         run_dir = (self.config.home or trisystem_home()) / "runs" / task_id
         status = TaskStatus(id=task_id, robot=request.robot, instruction=request.instruction, mode=request.mode,
                             scenario=request.scenario, seed=int(request.seed), run_dir=str(run_dir))
-        session = Session(status, link, self._clients, scheduler, self._recorder(run_dir), session_config,
-                          hub=self.hub)
+        kind = LockstepSession if link.hello.lockstep else Session  # the simulated clock is the agent's
+        session = kind(status, link, self._clients, scheduler, self._recorder(run_dir), session_config, hub=self.hub)
         self._sessions[task_id] = session
         self._busy[request.robot] = task_id
         self._runners[task_id] = asyncio.create_task(self._run(session), name=f"task {task_id}")

@@ -15,8 +15,8 @@ import asyncio
 import collections
 import contextlib
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Coroutine
+from dataclasses import asdict
 from typing import Any
 
 import grpc
@@ -27,6 +27,7 @@ from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
 from orchestrator.recorder import RunRecorder
 from orchestrator.scheduler import BrainQuery, Decision, Scheduler
+from orchestrator.session_config import SessionConfig
 from orchestrator.tally import EpisodeTally, sim_time
 from orchestrator.tasks import TaskState, TaskStatus
 from trisystem import codec
@@ -42,37 +43,13 @@ _STATUS_EVENTS = frozenset({"episode_start", "episode_end", "brain", "trigger", 
                             "hold", "resume", "rpc_error", "report", "task"})
 
 
-@dataclass(frozen=True)
-class SessionConfig:
-    """Timing of an episode. Seconds unless named otherwise."""
+class EpisodeOver(Exception):
+    """Ends an episode with ``state`` for ``reason`` (raised inside the episode's loops)."""
 
-    time_limit_s: float = 300.0
-    low_water: int = 10  # request a chunk when the agent holds fewer actions than this
-    horizon: int = 0  # chunk length H asked of the Cerebellum; 0 is the server's default
-    critic_hz: float = 20.0  # the critic loop's top rate (it runs slower when the Critic is slower)
-    start_timeout_s: float = 60.0  # StartEpisode -> EPISODE_STARTED
-    reset_timeout_s: float = 30.0  # ResetRobot -> RESET_DONE
-    backoff_initial_s: float = 0.2
-    backoff_max_s: float = 2.0
-    events_kept: int = 200  # recent events in TaskStatus.events
-    record_every: int = 1  # keep every n-th head frame for the video
-
-    def __post_init__(self) -> None:
-        for name in ("time_limit_s", "critic_hz", "start_timeout_s", "reset_timeout_s", "backoff_initial_s",
-                     "backoff_max_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.low_water < 1 or self.horizon < 0 or self.events_kept < 1 or self.record_every < 1:
-            raise ValueError("low_water, events_kept and record_every must be >= 1 and horizon >= 0")
-
-
-class _EpisodeOver(Exception):
     def __init__(self, state: TaskState, reason: str) -> None:
         super().__init__(reason)
         self.state = state
         self.reason = reason
-
-
 
 
 class Session:
@@ -123,7 +100,7 @@ class Session:
         try:
             await self._body
             state, reason = "failed", "the episode ended without an outcome"
-        except _EpisodeOver as e:
+        except EpisodeOver as e:
             state, reason = e.state, e.reason
         except asyncio.CancelledError:
             state, reason = "stopped", self._stop_reason or "orchestrator shut down"
@@ -177,34 +154,37 @@ class Session:
             async with asyncio.timeout(self.config.time_limit_s):
                 await self._steps()
         except TimeoutError:
-            raise _EpisodeOver("timeout", f"time limit of {self.config.time_limit_s:g} s") from None
+            raise EpisodeOver("timeout", f"time limit of {self.config.time_limit_s:g} s") from None
 
     async def _steps(self) -> None:
         await self._start_agent()
         query = self.scheduler.start()  # l.1
         if query is not None:
             await self._query_brain(query)
-        loops = [asyncio.create_task(self._chunk_loop()), asyncio.create_task(self._watch_link())]
-        if self.scheduler.uses_critic:
-            loops.append(asyncio.create_task(self._critic_loop()))
+        loops = [asyncio.create_task(c) for c in self._loops()]
         try:
             done, _ = await asyncio.wait(loops, return_when=asyncio.FIRST_EXCEPTION)
             for task in done:
-                task.result()  # re-raises _EpisodeOver, or the error that ended a loop
+                task.result()  # re-raises EpisodeOver, or the error that ended a loop
         finally:
             for task in loops:
                 task.cancel()
             await asyncio.gather(*loops, return_exceptions=True)
+
+    def _loops(self) -> list[Coroutine[Any, Any, None]]:
+        """What runs side by side once the first subtask is known (the lockstep session runs one tick loop)."""
+        loops = [self._chunk_loop(), self._watch_link()]
+        return [*loops, self._critic_loop()] if self.scheduler.uses_critic else loops
 
     async def _start_agent(self) -> None:
         report = await self._command(
             agent_pb2.AgentDown(start=agent_pb2.StartEpisode(scenario=self.status.scenario, seed=self.status.seed)),
             agent_pb2.AgentReport.EPISODE_STARTED, self.config.start_timeout_s)
         if report is None:
-            raise _EpisodeOver("failed", f"the agent did not report EPISODE_STARTED within "
+            raise EpisodeOver("failed", f"the agent did not report EPISODE_STARTED within "
                                          f"{self.config.start_timeout_s:g} s")
         if report.kind == agent_pb2.AgentReport.COMMAND_FAILED:
-            raise _EpisodeOver("failed", f"the agent could not start the episode: {report.detail}")
+            raise EpisodeOver("failed", f"the agent could not start the episode: {report.detail}")
         self._resume_at = self._obs_count + 1
         await self._until(lambda: self._obs_count >= self._resume_at)  # the Brain must see the new scene
         self.tally.scene_ready = True  # the twin's account counts from this observation on
@@ -228,7 +208,7 @@ class Session:
 
     async def _watch_link(self) -> None:
         await self.link.closed.wait()
-        raise _EpisodeOver("failed", "the robot disconnected")
+        raise EpisodeOver("failed", "the robot disconnected")
 
     # ----------------------------------------------------------------------------------------------- System Three
     async def _critic_loop(self) -> None:
@@ -244,43 +224,48 @@ class Session:
         while True:
             await self._until(ready)
             started = time.monotonic()
-            obs = self.link.latest
-            subtask = self.scheduler.subtask
-            assert obs is not None and subtask is not None
-            epoch = self.epoch
             seen = self._obs_count
             try:
-                timed = await self.clients.evaluate(obs, subtask, robot=self.robot)
+                await self._judge()
             except ModelCallError as e:
                 backoff = await self._failed("critic", e, backoff)
                 continue
             backoff = self.config.backoff_initial_s
-            self._recovered("critic")
             last_seen = seen
-            try:
-                verdict = codec.verdict_from_proto(timed.response.verdict)
-            except ValueError as e:  # a broken answer is reported and ignored, never guessed
-                self._event("rpc_error", service="critic", method="Evaluate", code="BAD_VERDICT", detail=str(e),
-                            latency=timed.seconds)
-                continue
-            self.tally.critic_evaluations += 1
-            metrics.CRITIC_EVALUATIONS.labels(robot=self.robot).inc()
-            stale = epoch != self.epoch or subtask != self.scheduler.subtask or self._planning
-            self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
-                        epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=sim_time(obs), latency=timed.seconds,
-                        dropped=stale)
-            if stale:  # computed for a plan that no longer runs (docs/architecture.md, "Epochs")
-                self.tally.verdicts_dropped += 1
-                continue
-            if verdict.value is not None:
-                self.status.critic_value = verdict.value
-                metrics.CRITIC_VALUE.labels(robot=self.robot).set(verdict.value)
-            decision = self.scheduler.on_verdict(verdict)
-            if decision.withheld is not None:
-                metrics.TRIGGERS_WITHHELD.labels(robot=self.robot, reason=decision.withheld).inc()
-            if decision.trigger is not None:
-                await self._preempt(decision)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+
+    async def _judge(self) -> None:
+        """One critic tick on the latest observation: V_t, y_t <- C(O_t, g_t) (l.4), the scheduler's l.5-l.15, and
+        the preemption it asks for (l.16-l.18). ``ModelCallError`` when the Critic fails."""
+        obs = self.link.latest
+        subtask = self.scheduler.subtask
+        assert obs is not None and subtask is not None
+        epoch = self.epoch
+        timed = await self.clients.evaluate(obs, subtask, robot=self.robot)
+        self._recovered("critic")
+        try:
+            verdict = codec.verdict_from_proto(timed.response.verdict)
+        except ValueError as e:  # a broken answer is reported and ignored, never guessed
+            self._event("rpc_error", service="critic", method="Evaluate", code="BAD_VERDICT", detail=str(e),
+                        latency=timed.seconds)
+            return
+        self.tally.critic_evaluations += 1
+        metrics.CRITIC_EVALUATIONS.labels(robot=self.robot).inc()
+        stale = epoch != self.epoch or subtask != self.scheduler.subtask or self._planning
+        self._event("verdict", kind=verdict.kind, value=verdict.value, bin=verdict.bin, text=verdict.text,
+                    epoch=epoch, subtask=subtask, seq=obs.seq, sim_time=sim_time(obs), latency=timed.seconds,
+                    dropped=stale)
+        if stale:  # computed for a plan that no longer runs (docs/architecture.md, "Epochs")
+            self.tally.verdicts_dropped += 1
+            return
+        if verdict.value is not None:
+            self.status.critic_value = verdict.value
+            metrics.CRITIC_VALUE.labels(robot=self.robot).set(verdict.value)
+        decision = self.scheduler.on_verdict(verdict)
+        if decision.withheld is not None:
+            metrics.TRIGGERS_WITHHELD.labels(robot=self.robot, reason=decision.withheld).inc()
+        if decision.trigger is not None:
+            await self._preempt(decision)
 
     async def _preempt(self, decision: Decision) -> None:
         """l.16-l.18: flush A (epoch bump), reset the robot on stagnation, query the Brain with m."""
@@ -312,9 +297,9 @@ class Session:
         await self._until(lambda: self._obs_count > after)  # the Brain sees the robot after the reset
 
     # ----------------------------------------------------------------------------------------------- System Two
-    async def _query_brain(self, query: BrainQuery) -> None:
+    async def _query_brain(self, query: BrainQuery) -> float:
         """g_t <- Brain(O_t, l, m), retried with backoff while the Brain is down; ends the episode on the terminal
-        subtask."""
+        subtask. Returns the Brain's model seconds."""
         backoff = self.config.backoff_initial_s
         while True:
             obs = self.link.latest
@@ -337,13 +322,14 @@ class Session:
         try:
             self.scheduler.on_brain_answer(answer)
         except ValueError as e:
-            raise _EpisodeOver("failed", str(e)) from e
+            raise EpisodeOver("failed", str(e)) from e
         if not self.tally.subtasks or self.tally.subtasks[-1] != answer:
             self.tally.subtasks.append(answer)
         self.status.current_subtask = answer
         self._notify()
         if self.scheduler.terminal:
-            raise _EpisodeOver("succeeded", f"the Brain answered {answer!r}")
+            raise EpisodeOver("succeeded", f"the Brain answered {answer!r}")
+        return timed.response.model_seconds
 
     # ----------------------------------------------------------------------------------------------- System One
     def _chunk_wanted(self) -> bool:
@@ -465,6 +451,8 @@ class Session:
                         self.recorder.frame(self._t(), codec.image_from_proto(img))
         if obs.HasField("privileged") and (change := self.tally.twin_change(obs.privileged)):
             self._event("twin", **change)  # for the evaluator, never for a decision
+        if (end := self.tally.evaluator_end(obs, self.config.end_after_success_s)) is not None:
+            self.stop(end)
         self._notify()
 
     def _on_report(self, report: agent_pb2.AgentReport) -> None:

@@ -29,18 +29,31 @@ class EpisodeTally:
     verdicts_dropped: int = 0
     no_plans: int = 0  # Brain answers refused as no plan
     degraded: list[dict[str, Any]] = field(default_factory=list)
-    twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool] | None = None
+    twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool, float | None] | None = None
     scene_ready: bool = False  # the robot reported this episode's scene laid out
+    success_since: float | None = None  # the twin's time since which it shows the task done (None: not done)
 
     def twin_change(self, truth: common_pb2.PrivilegedTruth) -> dict[str, Any] | None:
         """The twin's own account when it changed since the last observation (goals met, objects fallen, task
-        success), as a ``twin`` trace record's fields; None when nothing changed, or before this episode's scene
-        (an observation of the previous one can still arrive)."""
-        seen = (tuple(truth.completed_subtasks), tuple(truth.fallen_objects), bool(truth.task_success))
+        success, when a push began), as a ``twin`` trace record's fields; None when nothing changed, or before this
+        episode's scene (an observation of the previous one can still arrive)."""
+        push = truth.push_time if truth.HasField("push_time") else None
+        seen = (tuple(truth.completed_subtasks), tuple(truth.fallen_objects), bool(truth.task_success), push)
         if not self.scene_ready or seen == self.twin_seen:
             return None
         self.twin_seen = seen
-        return {"completed": list(seen[0]), "fallen": list(seen[1]), "success": seen[2], "sim_time": truth.sim_time}
+        if seen[2] != (self.success_since is not None):
+            self.success_since = truth.sim_time if seen[2] else None
+        return {"completed": list(seen[0]), "fallen": list(seen[1]), "success": seen[2], "sim_time": truth.sim_time,
+                "push_time": push}
+
+    def evaluator_end(self, obs: common_pb2.Observation, after_s: float | None) -> str | None:
+        """Why the evaluator ends the episode (``SessionConfig.end_after_success_s``) once the twin has shown the
+        task done for ``after_s`` seconds of its time; None before that, or when the rule is off."""
+        t = sim_time(obs)
+        if after_s is None or self.success_since is None or t is None or t - self.success_since < after_s:
+            return None
+        return f"the evaluator: the twin has shown the task done since {self.success_since:.2f} s"
 
     def summary(self, status: TaskStatus, link: RobotLink, scheduler: Scheduler, epoch: int,
                 ended_at: float | None) -> dict[str, Any]:
@@ -61,5 +74,5 @@ class EpisodeTally:
             "degraded": list(self.degraded),
             "started_at": status.started_at, "ended_at": ended_at,
             "duration_s": (ended_at or time.time()) - (status.started_at or time.time()),
-            "sim_time_s": sim, "steps": round(sim * hz) if sim is not None and hz else None,
+            "sim_time_s": sim, "steps": round(sim * hz) if sim is not None and hz else None, "control_hz": hz,
         }

@@ -14,12 +14,15 @@ motion instead of rewinding it.
 
 Every tick is logged with the epoch of the action it executed (in memory, and as JSON lines when configured); the
 execute loop's measured periods and overruns go to the orchestrator as ``CONTROL_STATS`` reports.
+
+With ``lockstep`` (the simulated clock, ``robot_agent.lockstep``) one thread does it all in turn: observe, send the
+observation, wait for the orchestrator's ``Step`` for that tick, execute the tick (an action or a hold), observe
+again. Resets and new episodes run between ticks and are followed by a fresh observation of the same tick.
 """
 
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import os
 import queue
@@ -34,6 +37,8 @@ import numpy as np
 
 from robot_agent.buffer import ActionBuffer
 from robot_agent.link import AgentLinkClient, LinkConfig
+from robot_agent.lockstep import StepGate
+from robot_agent.records import ActionLog, ChunkRecord, LoopStats, TickRecord
 from robot_agent.robot import Robot
 from robot_agent.safety import ActionRejected, SafetyFilter
 from trisystem import codec, defaults
@@ -64,124 +69,7 @@ class AgentConfig:
     realtime_priority: int | None = 10
     capture_nice: int = 0
     gil_switch_interval_s: float | None = 0.001
-
-
-@dataclass(frozen=True)
-class TickRecord:
-    """One execute-loop tick: what was commanded and from which plan epoch (``held``: no action was available)."""
-
-    tick: int
-    time: float  # monotonic seconds at the tick's start
-    held: bool
-    epoch: int  # epoch of the executed action; for a hold, the epoch last executed
-    observation_seq: int
-    index: int  # the action's index in its chunk (-1 for a hold)
-    command: tuple[float, ...]
-    clamped: bool
-
-    def to_json(self) -> str:
-        d = self.__dict__.copy()
-        d["command"] = [round(c, 6) for c in self.command]
-        return json.dumps(d)
-
-
-@dataclass(frozen=True)
-class ChunkRecord:
-    """One chunk's arrival: its epoch, the observation it answers, how many of its actions had already elapsed
-    (``skip``), and whether the buffer took it."""
-
-    time: float
-    epoch: int
-    observation_seq: int
-    skip: int
-    accepted: bool
-    reason: str = ""
-
-
-class ActionLog:
-    """Every tick the agent executed; thread-safe, with an optional JSON-lines file."""
-
-    def __init__(self, capacity: int, path: Path | None = None) -> None:
-        self._records: collections.deque[TickRecord] = collections.deque(maxlen=capacity)
-        self._lock = threading.Lock()
-        self._file = None
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = path.open("a", buffering=1)
-
-    def append(self, record: TickRecord) -> None:
-        with self._lock:
-            self._records.append(record)
-            if self._file is not None:
-                self._file.write(record.to_json() + "\n")
-
-    def records(self) -> list[TickRecord]:
-        """A snapshot of the kept records, oldest first."""
-        with self._lock:
-            return list(self._records)
-
-    def executed(self) -> list[TickRecord]:
-        """Only the ticks that executed a buffered action."""
-        return [r for r in self.records() if not r.held]
-
-    def close(self) -> None:
-        with self._lock:
-            if self._file is not None:
-                self._file.close()
-                self._file = None
-
-
-class LoopStats:
-    """The execute loop's measured periods, overruns and hold count."""
-
-    def __init__(self, keep: int = 100_000) -> None:
-        self._lock = threading.Lock()
-        self._pending: list[float] = []
-        self.periods: collections.deque[float] = collections.deque(maxlen=keep)
-        self.ticks = 0
-        self.overruns = 0
-        self.held = 0
-        self.executed = 0
-        self._pending_overruns = 0
-        self._pending_held = 0
-
-    def record(self, period: float | None, *, overrun: bool, held: bool) -> None:
-        with self._lock:
-            self.ticks += 1
-            if period is not None:
-                self.periods.append(period)
-                self._pending.append(period)
-            if overrun:
-                self.overruns += 1
-                self._pending_overruns += 1
-            if held:
-                self.held += 1
-                self._pending_held += 1
-            else:
-                self.executed += 1
-
-    def drain(self) -> agent_pb2.ControlStats:
-        """What was measured since the last drain, as the proto the orchestrator reads."""
-        with self._lock:
-            msg = agent_pb2.ControlStats(periods=self._pending, overruns=self._pending_overruns,
-                                         held_ticks=self._pending_held, ticks_total=self.ticks,
-                                         overruns_total=self.overruns, actions_executed_total=self.executed)
-            self._pending = []
-            self._pending_overruns = 0
-            self._pending_held = 0
-            return msg
-
-    def summary(self, nominal: float) -> dict[str, float]:
-        """Period statistics in seconds and the period error |T - nominal| quantiles."""
-        with self._lock:
-            p = np.asarray(self.periods, dtype=np.float64)
-        if p.size == 0:
-            return {"ticks": float(self.ticks), "overruns": float(self.overruns)}
-        err = np.abs(p - nominal)
-        return {"ticks": float(self.ticks), "overruns": float(self.overruns), "period_mean": float(p.mean()),
-                "period_p50": float(np.percentile(p, 50)), "period_p99": float(np.percentile(p, 99)),
-                "error_p50": float(np.percentile(err, 50)), "error_p99": float(np.percentile(err, 99)),
-                "error_max": float(err.max())}
+    lockstep: bool = False  # the simulated clock: a tick runs only on the orchestrator's Step (module doc)
 
 
 class Agent:
@@ -215,18 +103,23 @@ class Agent:
         self._seq_lock = threading.Lock()
         self._was_executing = False
         self._tick_done = threading.Event()  # set after each tick's actuation; the capture thread phase-locks to it
+        self.gate = StepGate()
+        self._frame_due = True  # lockstep: the current tick's observation is still to be sent
         hello = agent_pb2.AgentHello(robot_id=self.config.robot_id, robot_kind=self.config.robot_kind,
                                      cameras=list(spec.cameras), state_dim=spec.action_dim,
-                                     action_dim=spec.action_dim, control_hz=1.0 / self.period)
+                                     action_dim=spec.action_dim, control_hz=1.0 / self.period,
+                                     lockstep=self.config.lockstep)
         self.link = AgentLinkClient(self.config.link, hello, self._on_message, self._on_connection)
 
     # ---- lifecycle -------------------------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the execute loop, the capture thread and the link."""
+        """Start the execute loop, the capture thread and the link (lockstep: the one lockstep loop and the link)."""
         if self.config.gil_switch_interval_s is not None:
             sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; the agent owns its process
-        for target, name in ((self._execute_loop, "agent-execute"), (self._capture_loop, "agent-capture")):
+        loops = (((self._lockstep_loop, "agent-lockstep"),) if self.config.lockstep else
+                 ((self._execute_loop, "agent-execute"), (self._capture_loop, "agent-capture")))
+        for target, name in loops:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -257,7 +150,10 @@ class Agent:
     # ---- link callbacks (link thread) ------------------------------------------------------------------------
 
     def _on_connection(self, up: bool) -> None:
-        if not up:
+        if up:  # lockstep: a new stream gets the current tick's observation again
+            self._frame_due = True
+            self.gate.wake()
+        else:
             self.buffer.clear()  # link lost: hold, never run on a plan nobody supervises
             if not self._stop.is_set():
                 log.warning("link lost: holding position")
@@ -268,14 +164,18 @@ class Agent:
             self._on_chunk(down.chunk)
         elif kind == "flush":
             self.buffer.flush(down.flush.epoch)
+        elif kind == "step":
+            self.gate.grant(down.step.tick)
         elif kind == "reset":
             epoch = down.reset.epoch
             self.buffer.flush(epoch)
             self._robot_commands.put(lambda: self._reset_to_home(epoch))
+            self.gate.wake()
         elif kind == "start":
             self.buffer.clear()
             scenario, seed = down.start.scenario, down.start.seed
             self._robot_commands.put(lambda: self._start_episode(scenario, seed))
+            self.gate.wake()
         elif kind == "stop":
             self.buffer.clear()
             log.info("stop from orchestrator (%s): holding", down.stop.reason)
@@ -304,6 +204,7 @@ class Agent:
     # ---- commands (run on the execute loop's thread, between ticks) ------------------------------------------
 
     def _reset_to_home(self, epoch: int) -> None:
+        self._frame_due = True  # lockstep: the orchestrator waits for the robot's state after it, failed or not
         try:
             self.robot.reset_to_home()
         except Exception as e:  # the robot stays where it is and holds; the orchestrator decides what next
@@ -326,6 +227,8 @@ class Agent:
         self._command = None  # the new layout's pose comes with the next observation
         self._state_wanted_after = time.monotonic()
         self._last_epoch = self.buffer.floor_epoch
+        self.gate.restart()
+        self._frame_due = True
         self.link.send_report(Report(kind=Report.EPISODE_STARTED, detail=f"{scenario} seed {seed}"))
 
     # ---- execute loop ----------------------------------------------------------------------------------------
@@ -362,6 +265,23 @@ class Agent:
                 next_stats = wake + self.config.stats_every_s
                 self.link.send_report(Report(kind=Report.CONTROL_STATS, epoch=self._last_epoch,
                                              control=self.stats.drain()))
+
+    def _lockstep_loop(self) -> None:
+        """The simulated clock's loop: observe tick t once, wait for its Step, execute it; commands in between."""
+        tick = 0
+        while not self._stop.is_set():
+            if self._run_commands():
+                continue
+            if self._frame_due:
+                if not self.link.wait_connected(0.2):
+                    continue
+                self._frame_due = False
+                self._capture_once()
+            if self.gate.wait(0.2):
+                self._tick(tick, time.monotonic())
+                tick += 1
+                self.gate.advance()
+                self._frame_due = True
 
     def _run_commands(self) -> bool:
         ran = False
@@ -459,6 +379,7 @@ class Agent:
         up = agent_pb2.AgentUp()
         codec.observation_to_proto(obs, robot_id=self.config.robot_id, seq=seq, capture_time=t,
                                    actions_buffered=len(self.buffer), epoch_executing=self._last_epoch,
+                                   tick=self.gate.tick if self.config.lockstep else 0,
                                    jpeg_quality=self.config.jpeg_quality, out=up.observation)
         self.link.offer_observation(up)
 

@@ -106,6 +106,7 @@ def truth_to_proto(truth: PrivilegedTruth) -> pb.PrivilegedTruth:
         fallen_objects=list(truth.fallen_objects),
         task_success=truth.task_success,
         sim_time=truth.sim_time,
+        push_time=truth.push_time,
     )
 
 
@@ -126,11 +127,12 @@ def truth_from_proto(t: pb.PrivilegedTruth) -> PrivilegedTruth:
         fallen_objects=tuple(t.fallen_objects),
         task_success=t.task_success,
         sim_time=t.sim_time,
+        push_time=t.push_time if t.HasField("push_time") else None,
     )
 
 
 def observation_to_proto(obs: RobotObservation, *, robot_id: str, seq: int, capture_time: float,
-                         actions_buffered: int = 0, epoch_executing: int = 0,
+                         actions_buffered: int = 0, epoch_executing: int = 0, tick: int = 0,
                          jpeg_quality: int | None = None, out: pb.Observation | None = None) -> pb.Observation:
     """Encode a robot observation for the wire.
 
@@ -140,7 +142,7 @@ def observation_to_proto(obs: RobotObservation, *, robot_id: str, seq: int, capt
     msg = pb.Observation() if out is None else out
     msg.Clear()
     msg.robot_id, msg.seq, msg.capture_time = robot_id, seq, capture_time
-    msg.actions_buffered, msg.epoch_executing = actions_buffered, epoch_executing
+    msg.actions_buffered, msg.epoch_executing, msg.tick = actions_buffered, epoch_executing, tick
     for cam, frame in obs.images.items():
         if jpeg_quality is None:
             _raw_into(msg.images.add(), cam, frame)

@@ -63,6 +63,8 @@ class StackConfig:
     critic_options: tuple[str, ...] = ()
     robot: str = "twin"
     robot_id: str = defaults.ROBOT_ID
+    robots: int = 1  # twin agents on the one orchestrator (``robot_ids``)
+    clock: str = "wall"  # the agents' clock: "wall" (real time) or "sim" (lockstep, for evaluation)
     home: Path = field(default_factory=home_dir)
     health_timeout_s: float = 180.0
     agent_log: Path | None = None  # the agent's per-tick JSON lines, if wanted
@@ -85,6 +87,12 @@ class StackConfig:
         if LEARNED_CEREBELLUM.is_dir():
             return "flow", _options((f"checkpoint={LEARNED_CEREBELLUM}", *self.cerebellum_options))
         return "scripted", _options(self.cerebellum_options)
+
+    def robot_ids(self) -> list[str]:
+        """The agents' robot ids: ``robot_id`` for one robot, ``robot_id-0`` ... for several."""
+        if self.robots < 1:
+            raise ValueError(f"robots must be >= 1, got {self.robots}")
+        return [self.robot_id] if self.robots == 1 else [f"{self.robot_id}-{i}" for i in range(self.robots)]
 
     @property
     def http_url(self) -> str:
@@ -207,10 +215,14 @@ class Stack:
                                 "--metrics-port", str(port + defaults.METRICS_OFFSET), *extra],
                          lambda: grpc_serving(address), f"gRPC health SERVING on {address}")
 
-        agent = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
-                 "--robot-id", c.robot_id]
-        if c.agent_log is not None:
-            agent += ["--log", str(c.agent_log)]
+        def agent(robot_id: str) -> Child:
+            argv = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
+                    "--robot-id", robot_id, "--clock", c.clock]
+            if c.agent_log is not None:
+                argv += ["--log", str(c.agent_log)]
+            return Child("agent" if c.robots == 1 else f"agent-{robot_id}", argv,
+                         lambda: robot_connected(c, robot_id), f"robot {robot_id} listed by GET /api/robots")
+
         children = [
             server("brain", c.brain_backend, c.brain_port, _options(c.brain_options)),
             server("cerebellum", cerebellum, c.cerebellum_port, cerebellum_options),
@@ -222,8 +234,7 @@ class Stack:
                   lambda: orchestrator_up(c), f"GET {c.http_url}/api/health = 200"),
         ]
         if c.with_agent:
-            children.append(Child("agent", agent, lambda: robot_connected(c),
-                                  f"robot {c.robot_id} listed by GET /api/robots"))
+            children += [agent(robot_id) for robot_id in c.robot_ids()]
         return children
 
     def child(self, name: str) -> Child:

@@ -31,6 +31,7 @@ class PrivilegedTruth:
     fallen_objects: tuple[str, ...] = ()
     task_success: bool = False
     sim_time: float = 0.0
+    push_time: float | None = None  # sim time at which an external push (Fallen) began; None before it
 
     def pose(self, name: str) -> ObjectPose:
         """The pose of object ``name``; ``KeyError`` naming the known objects if absent."""

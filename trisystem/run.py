@@ -48,9 +48,10 @@ class RunResult:
 
 
 def start_task(config: StackConfig, token: str, *, scenario: str, mode: str, seed: int,
-               time_limit_s: float | None) -> str:
-    """``POST /api/tasks``; the task id, or ``StackError`` with the API's answer."""
-    body: dict[str, Any] = {"mode": mode, "robot": config.robot_id, "scenario": scenario, "seed": seed}
+               time_limit_s: float | None, robot: str | None = None) -> str:
+    """``POST /api/tasks`` on ``robot`` (default ``config.robot_id``); the task id, or ``StackError`` with the API's
+    answer."""
+    body: dict[str, Any] = {"mode": mode, "robot": robot or config.robot_id, "scenario": scenario, "seed": seed}
     if time_limit_s is not None:
         body["time_limit_s"] = time_limit_s
     status, reply = http_json("POST", f"{config.http_url}/api/tasks", body, token=token)

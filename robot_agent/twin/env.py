@@ -191,7 +191,8 @@ class TablewareEnv:
         """Privileged truth now: object poses and the task's state derived from them."""
         objects = tuple(ObjectPose(n, tuple(float(v) for v in self.object_pose(n)[:3]),
                                    tuple(float(v) for v in self.object_pose(n)[3:])) for n in OBJECTS)
-        raw = PrivilegedTruth(scenario=self.scenario, objects=objects, sim_time=self.sim_time)
+        raw = PrivilegedTruth(scenario=self.scenario, objects=objects, sim_time=self.sim_time,
+                              push_time=self.push_started_at)
         return task.annotate(raw)
 
     def render(self, data: mujoco.MjData | None = None) -> dict[str, np.ndarray]:

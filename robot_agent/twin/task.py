@@ -218,7 +218,7 @@ def annotate(truth: PrivilegedTruth, vocab: Vocabulary | None = None) -> Privile
     return PrivilegedTruth(scenario=truth.scenario, objects=truth.objects,
                            subtask_in_progress=next_subtask(truth, "", v), completed_subtasks=completed,
                            fallen_objects=fallen, task_success=all(done.values()) and not fallen,
-                           sim_time=truth.sim_time)
+                           sim_time=truth.sim_time, push_time=truth.push_time)
 
 
 # ---- the oracle Critic's progress ------------------------------------------------------------------------------

@@ -36,7 +36,10 @@ class _Pending:
 
 
 def request_seed(request: cerebellum_pb2.ActRequest) -> int:
-    """The sampling seed of a request: a hash of robot, epoch and observation seq."""
+    """The sampling seed of a request: the caller's ``sample_seed`` when it sets one, else a hash of robot, epoch
+    and observation seq."""
+    if request.sample_seed:
+        return request.sample_seed & 0x7FFFFFFF
     key = f"{request.observation.robot_id}|{request.epoch}|{request.observation.seq}".encode()
     return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") & 0x7FFFFFFF
 

@@ -18,7 +18,7 @@ from orchestrator.clients import Deadlines, Endpoints
 from orchestrator.metrics import REGISTRY
 from orchestrator.scheduler import SchedulerConfig
 from orchestrator.service import Orchestrator, OrchestratorConfig
-from orchestrator.session import SessionConfig
+from orchestrator.session_config import SessionConfig
 from orchestrator.tasks import Mode, RobotBusy, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from services.common.testing import RunningServer, serve_in_thread
 
