@@ -93,6 +93,7 @@ class LockstepSession(Session):
 
     async def _resolve(self) -> None:
         """Steps 1-4 of the module doc for the current tick."""
+        sent = self.tally.chunks_sent
         self._deliver_due()
         if self._busy_until > self.tick:
             return
@@ -100,7 +101,8 @@ class LockstepSession(Session):
             await self._retrying("critic", self._judge)
         latest = self.link.latest
         assert latest is not None
-        low = self._flushed or latest.actions_buffered < self.config.low_water
+        # the observation counts the buffer before this tick's delivery; a flush empties it whatever it counted
+        low = self._flushed or (latest.actions_buffered < self.config.low_water and self.tally.chunks_sent == sent)
         if self._busy_until > self.tick or self._in_flight is not None or not low:
             return
         query = self.scheduler.chunk_query()

@@ -5,7 +5,9 @@ monotonic clock). Types: ``episode_start``, ``brain`` (reason, memory, subtask, 
 bin, text, epoch, subtask, seq, latency, dropped), ``trigger`` (trigger, memory, reset, subtask, epoch), ``flush``
 (epoch, why), ``reset`` / ``reset_done``, ``chunk`` (epoch, subtask, seq, actions, latency, executed, reason when
 discarded), ``rpc_error`` (service, method, code, detail, latency), ``hold`` / ``resume``, ``report`` (agent reports),
-``episode_end`` (outcome, reason).
+``twin`` (the twin's account: completed, fallen, success, sim_time, push_time), ``episode_end`` (outcome, reason). On
+the simulated clock every record also carries ``tick`` and a ``clock`` record states its settings
+(``orchestrator.lockstep``).
 
 Head frames go to a ``FrameSink`` when one is given (the video writer of ``orchestrator.report``), and a
 ``finalize(run_dir)`` hook runs after the files are closed (``orchestrator.report.make_report``: the timeline PNG).

@@ -14,6 +14,7 @@ from services.cerebellum.backend import BACKENDS, ActInput
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
 from services.cerebellum.flow.data import FAULTY, frame_prompts
+from services.cerebellum.server import request_seed
 from services.common.backend import load_backend
 from services.common.testing import serve_in_thread
 from trisystem import vocabulary
@@ -81,6 +82,13 @@ def _request(obs: RobotObservation, subtask: str, epoch: int, robot: str = "r0")
     req = cerebellum_pb2.ActRequest(subtask=subtask, epoch=epoch)
     observation_to_proto(obs, robot_id=robot, seq=epoch, capture_time=0.0, out=req.observation)
     return req
+
+
+def test_the_caller_seeds_the_noise_when_it_sets_sample_seed() -> None:
+    a, b = _request(_obs(0), G, epoch=3, robot="r0"), _request(_obs(0), G, epoch=9, robot="r1")
+    assert request_seed(a) != request_seed(b)  # the server's own seed: robot, epoch and observation
+    a.sample_seed = b.sample_seed = 12345  # the simulated clock's: the episode and the tick, whatever the robot
+    assert request_seed(a) == request_seed(b) == 12345
 
 
 def test_served_and_batched_across_concurrent_requests(checkpoint: Path) -> None:

@@ -19,12 +19,12 @@ def _run(tmp_path: Path, records: list[dict], scenario: str = "fallen") -> Path:
 
 
 def test_scores_the_subtasks_the_twin_saw_done(tmp_path: Path) -> None:
-    trace = [{"type": "brain", "subtask": G[0]}, {"type": "twin", "completed": [], "fallen": [], "success": False},
-             {"type": "twin", "completed": [G[0]], "fallen": [], "success": False},
-             {"type": "brain", "subtask": G[1]}, {"type": "twin", "completed": [G[0]], "fallen": ["cup_a"],
-                                                  "success": False},
-             {"type": "brain", "subtask": G[3]}, {"type": "twin", "completed": [G[0]], "fallen": [],
-                                                  "success": False}]
+    def twin(t: float, completed: list[str], fallen: list[str]) -> dict:
+        return {"type": "twin", "completed": completed, "fallen": fallen, "success": False, "sim_time": t}
+
+    trace = [{"type": "brain", "subtask": G[0]}, twin(0.1, [], []), twin(9.0, [G[0]], []),
+             {"type": "brain", "subtask": G[1]}, twin(12.0, [G[0]], ["cup_a"]),
+             {"type": "brain", "subtask": G[3]}, twin(20.0, [G[0]], [])]
     summary = {"scenario": "fallen", "seed": 3, "mode": "tri", "outcome": "timeout", "brain_calls": {"start": 1}}
     o = score(_run(tmp_path, trace), summary)
     assert o.required == G[:3] + [G[3]] and o.attempted == [G[0], G[1], G[3]]
@@ -32,6 +32,9 @@ def test_scores_the_subtasks_the_twin_saw_done(tmp_path: Path) -> None:
     t = table([o])["fallen"]
     assert t["subtask_success"] == 2 / 3 and t["per_subtask"][G[1]]["rate"] == 0.0
     assert t["per_subtask"][G[2]]["attempted"] == 0 and t["per_subtask"][G[2]]["rate"] is None
+    m = o.measures  # the switch to the cup's subtask is explained by the fall, the first by the large bowl's goal
+    assert m["ended"] == "time limit" and not m["false_completion"] and m["oscillations"] == 0
+    assert m["brain_call_minimum"] == 1 + 4 + 1 and m["flush_after_push_ticks"] is None and m["held_empty_s"] is None
 
 
 def test_wilson_interval() -> None:

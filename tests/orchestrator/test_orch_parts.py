@@ -1,4 +1,4 @@
-"""Small parts of the orchestrator: the event hub, the run recorder, the agent link."""
+"""Small parts of the orchestrator: the event hub, the run recorder, the agent link, the evaluator's end rule."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import pytest
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
 from orchestrator.recorder import RunRecorder
+from orchestrator.session_config import SessionConfig
+from orchestrator.tally import EpisodeTally
 from trisystem.v1 import agent_pb2, common_pb2
 
 
@@ -86,3 +88,26 @@ def test_link_tracks_the_highest_epoch() -> None:
         with pytest.raises(ValueError, match="robot_id"):
             RobotLink(agent_pb2.AgentHello())
     asyncio.run(main())
+
+
+def test_evaluator_ends_an_episode_once_the_twin_showed_it_done_long_enough() -> None:
+    def obs(t: float, success: bool, push: float | None = None) -> common_pb2.Observation:
+        o = common_pb2.Observation(privileged=common_pb2.PrivilegedTruth(sim_time=t, task_success=success))
+        if push is not None:
+            o.privileged.push_time = push
+        return o
+
+    tally = EpisodeTally(scene_ready=True)
+    seen = []
+    for t, done, push in ((1.0, False, None), (2.0, False, 1.5), (10.0, True, 1.5), (11.0, True, 1.5),
+                          (11.5, False, 1.5), (12.0, True, 1.5), (14.9, True, 1.5), (15.0, True, 1.5)):
+        o = obs(t, done, push)
+        change = tally.twin_change(o.privileged)
+        seen.append((change and change["push_time"], tally.evaluator_end(o, 3.0), tally.evaluator_end(o, None)))
+    assert [s[0] for s in seen[:3]] == [None, 1.5, 1.5]  # the push is part of the twin's account
+    assert [s[1] is not None for s in seen] == [False] * 7 + [True]  # success lapsed at 11.5: counted from 12.0
+    assert all(s[2] is None for s in seen) and seen[-1][1].startswith("the evaluator")
+    with pytest.raises(ValueError, match="charge"):
+        SessionConfig(charge="sometimes")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="critic_every"):
+        SessionConfig(critic_every=0)

@@ -13,7 +13,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from trisystem.evaluation.cli import add_episode_arguments
+from trisystem.evaluation.runner import add_episode_arguments
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -46,7 +46,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from trisystem.evaluation.cli import run_episodes
+    from trisystem.evaluation.runner import run_episodes
 
     options = ((f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()) + tuple(args.option)
     run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options), "critic": (args.critic, ())})

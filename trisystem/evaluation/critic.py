@@ -9,12 +9,12 @@ import json
 import shlex
 from pathlib import Path
 
-from trisystem.evaluation.cli import add_episode_arguments
+from trisystem.evaluation.runner import add_episode_arguments
 from trisystem.intervals import wilson
 
 
 def _closed_loop(args: argparse.Namespace) -> int:
-    from trisystem.evaluation.cli import run_episodes
+    from trisystem.evaluation.runner import run_episodes
     from trisystem.evaluation.triggers import audit, plot
 
     options = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from trisystem.evaluation.cli import clock_settings, run_episodes, stack_config
+from trisystem.evaluation.runner import add_episode_arguments, clock_settings, run_episodes, stack_config
 from trisystem.launcher import LEARNED_CEREBELLUM, LEARNED_CRITIC, REPO, Stack, control_token, home_dir
 
 MODES = ("single", "dual", "tri")
@@ -123,8 +123,6 @@ def _table1(args: argparse.Namespace) -> int:
 
 def register_table1(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """The ``eval table1`` command."""
-    from trisystem.evaluation.cli import add_episode_arguments
-
     t = sub.add_parser("table1", help="the paper's Table 1: modes x scenarios x trials, beside the paper's numbers")
     t.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     t.add_argument("--scenario", nargs="+", default=list(SCENARIOS), help="scenarios (default all four)")
