@@ -242,3 +242,38 @@ def test_overruns_are_counted_without_catch_up_bursts(link_server, kinematic_rob
                   what="overruns reported")
     finally:
         a.stop()
+
+
+def test_lockstep_agent_executes_one_tick_per_step(robot, link_server) -> None:
+    """The simulated clock: one observation per tick, nothing executed before the Step of that tick, a reset between
+    ticks followed by a new observation of the same tick."""
+    import time
+
+    config = AgentConfig(robot_id="sim-0", robot_kind="kinematic", lockstep=True,
+                         link=LinkConfig(target=link_server.target, backoff_initial_s=0.05, connect_timeout_s=0.5))
+    a = Agent(robot, config)
+    a.start()
+    try:
+        _wait_for(lambda: link_server.of_kind("hello") and link_server.of_kind("observation"), what="first frame")
+        assert link_server.of_kind("hello")[0].lockstep
+        link_server.push(agent_pb2.AgentDown(start=agent_pb2.StartEpisode(scenario="ordered", seed=1)))
+        _wait_for(lambda: link_server.reports(Report.EPISODE_STARTED), what="EPISODE_STARTED")
+        _wait_for(lambda: len(link_server.of_kind("observation")) == 2, what="the frame of tick 0")
+        applied = len(robot.applied)
+        link_server.push(chunk_msg(ramp(5), epoch=1, seq=link_server.latest_observation().seq))
+        time.sleep(0.3)
+        assert len(robot.applied) == applied and len(link_server.of_kind("observation")) == 2  # no Step, no tick
+        for tick in range(3):
+            assert link_server.latest_observation().tick == tick
+            link_server.push(agent_pb2.AgentDown(step=agent_pb2.Step(tick=tick)))
+            _wait_for(lambda t=tick: link_server.latest_observation().tick == t + 1, what=f"the frame of {tick + 1}")
+        assert len(robot.applied) == applied + 3
+        np.testing.assert_allclose(robot.applied[-1], ramp(5)[2])  # the chunk's first three actions, in order
+        assert link_server.latest_observation().actions_buffered == 2
+        frames = len(link_server.of_kind("observation"))
+        link_server.push(agent_pb2.AgentDown(reset=agent_pb2.ResetRobot(epoch=2)))
+        _wait_for(lambda: len(link_server.of_kind("observation")) == frames + 1, what="the frame after the reset")
+        assert link_server.reports(Report.RESET_DONE) and link_server.latest_observation().tick == 3
+        assert robot.resets == 1 and len(robot.applied) == applied + 3
+    finally:
+        a.stop()
