@@ -1,5 +1,5 @@
-"""``trisystem eval table1`` on the oracle backends (one scenario, one short trial per mode), and episodes of two
-twin agents side by side on one stack, resumed from their run folders."""
+"""``trisystem eval table1`` on the oracle backends (one scenario, one short trial per mode), episodes of two twin
+agents side by side on one stack, resumed from their run folders, and the backends of ``eval table2``'s cases."""
 
 from __future__ import annotations
 
@@ -49,3 +49,37 @@ def test_two_robots_share_one_stack_and_a_rerun_resumes(tmp_path: Path, monkeypa
     assert cli.main([*args[:args.index("--robots")], "--robots", "1", *args[args.index("--runs"):]]) == 0
     assert {p: p.stat().st_mtime_ns for p in runs.glob("*/outcome.json")} == stamps  # nothing ran again
     assert json.loads(report.read_text())["episodes"] == doc["episodes"]
+
+
+def test_table2_cases_name_their_backends_and_what_runs_in_place_of_a_missing_checkpoint(tmp_path: Path) -> None:
+    import argparse
+
+    from trisystem.evaluation.table2 import CASES, case_backends
+
+    given = tmp_path / "flow-arm"
+    given.mkdir()
+    args = argparse.Namespace(backends="learned", flow=str(tmp_path / "none"), flow_no_left_bowls=str(tmp_path / "no"),
+                              flow_arm_explicit=str(given), brain=str(tmp_path / "b"),
+                              brain_arm_explicit=str(tmp_path / "ba"))
+    chosen = {case: case_backends(case, args) for case in CASES}
+    assert chosen["case4"][0]["brain"] == ("oracle", ("arm_explicit=true",))
+    assert chosen["case3"][0]["cerebellum"] == ("flow", (f"checkpoint={given}",))
+    assert chosen["case1"][0]["cerebellum"] == ("scripted", ()) and any("no flow checkpoint" in n
+                                                                          for n in chosen["case1"][1])
+    assert chosen["case3"][0]["brain"] == ("oracle", ("arm_explicit=true",))  # no learned arm-explicit Brain here
+    assert any("no learned Brain" in n for n in chosen["case3"][1])
+    assert not any("Brain" in n for n in chosen["case4"][1])  # case 4's Brain is the ground truth by design
+    args.backends = "oracle"
+    assert case_backends("case2", args) == ({"brain": ("oracle", ()), "cerebellum": ("scripted", ()),
+                                             "critic": ("oracle", ())}, [])
+
+
+@pytest.mark.slow
+def test_single_mode_ends_once_the_twin_shows_the_task_done(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The Single baseline names no terminal subtask: the evaluator's end rule ends its episode, not the limit."""
+    monkeypatch.setenv("TRISYSTEM_HOME", str(tmp_path))
+    out = tmp_path / "results"
+    assert cli.main(["eval", "table1", "--backends", "oracle", "--modes", "single", "--scenario", "fallen",
+                     "--trials", "1", "--out", str(out), "--quiet"]) == 0
+    cell = json.loads((out / "table1.json").read_text())["cells"]["single"]["fallen"]
+    assert cell["successes"] == 1 and cell["ended"] == {"evaluator": 1} and cell["sim_time_s_mean"] < 150

@@ -97,7 +97,7 @@ def measures(run_dir: Path, summary: dict[str, Any], required: list[str], succes
         "flush_after_push_ticks": flush_after_push(trace, hz),
         "stagnation_resets": int((summary.get("preemptions") or {}).get("stagnation", 0)),
         "oscillations": oscillations(trace),
-        "held_empty_s": None if held is None else held / hz,
+        "held_empty_s": None if held is None else held / hz, "wall_s": summary.get("duration_s"),
     }
 
 

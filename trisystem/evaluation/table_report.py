@@ -13,8 +13,8 @@ LABELS = {"single": "Single", "dual": "Dual", "tri": "Tri", "ordered": "Ordered"
           "left_cup": "Left cup", "fallen": "Fallen"}
 
 
-def _label(key: str) -> str:
-    return LABELS.get(key, key)
+def _label(key: str, doc: dict[str, Any] | None = None) -> str:
+    return (doc or {}).get("labels", {}).get(key) or LABELS.get(key, key)
 
 
 def _num(value: Any, digits: int = 1) -> str:
@@ -36,7 +36,8 @@ def _setting(doc: dict[str, Any]) -> str:
     return (f"{doc['trials']} trials per cell on held-out seeds {doc['seeds'][0]}–{doc['seeds'][-1]}, {clock}; an "
             f"episode ends at the system's claim of completion, {doc['end_after_success_s']:g} s after the twin shows "
             f"the task done, or at {doc['time_limit_s']:g} s. Success is the twin's: a claim the twin does not back "
-            f"is a false completion. Wall time of the evaluation: {doc['evaluation_wall_s'] / 60:.1f} min.")
+            f"is a false completion. Wall time: {doc['evaluation_wall_s'] / 60:.1f} min for this run, "
+            f"{doc['episodes_wall_s'] / 60:.1f} min of episodes in all (resumed ones included).")
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -46,9 +47,10 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [f"# {doc['title']} on the twin ({doc['backends_kind']} backends)", "", _setting(doc), "",
              "| | " + " | ".join(_label(c) for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for row in rows:
-        lines.append(f"| {_label(row)} (ours) | " + " | ".join(_ours(doc["cells"][row].get(c)) for c in cols) + " |")
+        ours = " | ".join(_ours(doc["cells"][row].get(c)) for c in cols)
+        lines.append(f"| {_label(row, doc)} (ours) | {ours} |")
         theirs = paper["successes"].get(row, {})
-        lines.append(f"| {_label(row)} (paper) | " + " | ".join(
+        lines.append(f"| {_label(row, doc)} (paper) | " + " | ".join(
             f"{theirs[c]}/{paper['trials']}" if c in theirs else "–" for c in cols) + " |")
     lines += ["", "Per episode, mean over the cell (anomaly to flush: median ticks from the first frame showing the "
               "push to the `<aci>` flush; oscillations: subtask switches no completion or accident explains; hold: "
@@ -68,10 +70,11 @@ def markdown(doc: dict[str, Any]) -> str:
                        _num(cell.get("stagnation_resets_per_episode"), 2),
                        _num(cell.get("oscillations_per_episode"), 2), _num(cell.get("held_empty_s_per_episode")),
                        str(cell.get("false_completions", "–")), ended]
-            lines.append(f"| {_label(row)} | {_label(c)} | " + " | ".join(figures) + " |")
+            lines.append(f"| {_label(row, doc)} | {_label(c)} | " + " | ".join(figures) + " |")
     lines += ["", "Backends:", ""]
-    lines += [f"- {_label(row)}: " + ", ".join(f"{k} `{v}`" for k, v in m["backends"].items())
-              for row, m in doc["modes"].items()]
+    lines += [f"- {_label(row, doc)} ({m['mode']}): " + ", ".join(f"{k} `{v}`" for k, v in m["backends"].items())
+              + "".join(f"; {k} options `{' '.join(o)}`" for k, o in m["options"].items() if o)
+              for row, m in doc["rows"].items()]
     lines += [f"- note: {n}" for n in doc["notes"]]
     return "\n".join(lines) + "\n"
 
@@ -94,7 +97,7 @@ def plot(doc: dict[str, Any], path: Path) -> None:
         lo = np.array([c["success_ci95"][0] if c else np.nan for c in cells])
         hi = np.array([c["success_ci95"][1] if c else np.nan for c in cells])
         pos = x - 0.4 + width * (i + 0.5)
-        ax.bar(pos, rate, width * 0.9, label=f"{_label(row)} (ours)")
+        ax.bar(pos, rate, width * 0.9, label=f"{_label(row, doc)} (ours)")
         for p, r, a, b in zip(pos, rate, lo, hi, strict=True):
             ax.errorbar([p], [r], yerr=[[r - a], [b - r]], fmt="none", ecolor="0.2", capsize=3)
         theirs = doc["paper"]["successes"].get(row, {})

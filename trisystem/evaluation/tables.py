@@ -1,13 +1,14 @@
-"""``trisystem eval table1``: the paper's Table 1 on the twin, beside the paper's numbers.
+"""``trisystem eval table1``: the paper's Table 1 on the twin, beside the paper's numbers; ``run_grid``, which
+``eval table2`` shares.
 
 Modes (single, dual, tri) x scenarios x trials, on held-out seeds from ``EVAL_SEED_START`` (no trainer saw them),
-the same seeds for every mode. Each mode runs on its own stack through ``run_episodes`` (its episodes side by side
-on ``--robots`` twin agents), so each episode ends the same way in every mode: at the Brain's claim, ``--end-after-
-success`` seconds after the twin shows the task done, or at the time limit. The backends are the learned ones
-where their checkpoints exist (``learned_backends`` says what runs instead, and why, when one is missing);
-``--backends oracle`` gives the upper-bound rows. Outputs: ``<out>/table1.json``, ``table1.md`` (ours beside the
-paper's), ``table1.png`` (bars with Wilson 95 % intervals); each episode's run folder stays in ``--runs``, from
-which an interrupted evaluation resumes.
+the same seeds for every mode. Every row runs through ``run_episodes`` (its episodes side by side on ``--robots``
+twin agents; rows with the same backends on one stack), so each episode ends the same way in every mode: at the
+system's claim, ``--end-after-success`` seconds after the twin shows the task done, or at the time limit. The
+backends are the learned ones where their checkpoints exist (``learned_backends`` says what runs instead, and why,
+when one is missing); ``--backends oracle`` gives the upper-bound rows. Outputs: ``<out>/table1.json``,
+``table1.md`` (ours beside the paper's), ``table1.png`` (bars with Wilson 95 % intervals); each episode's run folder
+stays in ``--runs``, from which an interrupted evaluation resumes.
 """
 
 from __future__ import annotations
@@ -68,47 +69,46 @@ def learned_backends(mode: str) -> tuple[Backends, list[str]]:
     return {"brain": brain, "cerebellum": cerebellum, "critic": critic}, notes
 
 
-def _same_backends(chosen: dict[str, Backends]) -> list[list[str]]:
-    """The modes grouped by identical backends, in order."""
+def _same_backends(rows: dict[str, tuple[str, Backends]]) -> list[list[str]]:
+    """The rows grouped by identical backends, in order."""
     groups: dict[str, list[str]] = {}
-    for mode, backends in chosen.items():
-        groups.setdefault(repr(sorted(backends.items())), []).append(mode)
+    for row, (_, backends) in rows.items():
+        groups.setdefault(repr(sorted(backends.items())), []).append(row)
     return list(groups.values())
 
 
-def run_table1(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the grid ``args`` name, write the three outputs and return the JSON document."""
+def run_grid(args: argparse.Namespace, name: str, rows: dict[str, tuple[str, Backends]], notes: list[str],
+             header: dict[str, Any]) -> dict[str, Any]:
+    """Every row (its mode and backends) x ``args.scenario`` x ``args.trials``; rows with the same backends share one
+    stack. Writes ``<args.out>/<name>.json|md|png`` (``header``: the title, labels and the paper's numbers) and
+    returns the JSON document."""
     from trisystem.evaluation.table_report import write_outputs
 
-    choose = oracle_backends if args.backends == "oracle" else learned_backends
-    runs = Path(args.runs) if args.runs else home_dir() / "runs" / f"table1-{args.backends}"
+    for line in notes:
+        print(f"eval {name}: {line}", flush=True)
+    runs = Path(args.runs) if args.runs else home_dir() / "runs" / f"{name}-{args.backends}"
     started = time.monotonic()
-    chosen: dict[str, Backends] = {}
-    notes: list[str] = []
-    for mode in args.modes:
-        chosen[mode], why = choose(mode)
-        notes += why
-        for line in why:
-            print(f"eval table1: {line}", flush=True)
     docs: dict[str, dict[str, Any]] = {}
-    for group in _same_backends(chosen):  # modes with the same backends share one stack
-        config = stack_config(args, chosen[group[0]])
+    for group in _same_backends(rows):
+        config = stack_config(args, rows[group[0]][1])
         with Stack(config, control_token(config.home)) as stack:
             stack.start()
             stack.wait_ready()
-            for mode in group:
+            for row in group:
                 ns = copy.copy(args)
-                ns.mode, ns.scenario, ns.episodes = mode, args.scenario, args.trials
-                ns.runs, ns.json = str(runs / mode), str(runs / f"{mode}.json")
-                docs[mode] = run_episodes(ns, chosen[mode], stack=stack)
-    cells = {mode: docs[mode]["table"] for mode in args.modes}
-    backends = {mode: {"backends": docs[mode]["backends"], "options": docs[mode]["options"]} for mode in args.modes}
-    episodes = [e for mode in args.modes for e in docs[mode]["episodes"]]
-    result = {"title": "Table 1", "backends_kind": args.backends, "modes": backends, "notes": notes,
-              "trials": args.trials, "seeds": list(range(args.seed_start, args.seed_start + args.trials)),
-              **clock_settings(args), "cells": cells, "paper": {"trials": PAPER_TRIALS, "successes": PAPER_TABLE1},
-              "evaluation_wall_s": round(time.monotonic() - started, 1), "runs": str(runs), "episodes": episodes}
-    write_outputs(result, Path(args.out), "table1")
+                ns.mode, ns.episodes = rows[row][0], args.trials
+                ns.runs, ns.json = str(runs / row), str(runs / f"{row}.json")
+                docs[row] = run_episodes(ns, rows[row][1], stack=stack)
+    wall = [e["measures"].get("wall_s") or 0.0 for row in rows for e in docs[row]["episodes"]]
+    result = {**header, "backends_kind": args.backends, "notes": notes, "trials": args.trials,
+              "seeds": list(range(args.seed_start, args.seed_start + args.trials)), **clock_settings(args),
+              "rows": {row: {"mode": rows[row][0], "backends": docs[row]["backends"], "options": docs[row]["options"]}
+                       for row in rows},
+              "cells": {row: docs[row]["table"] for row in rows},
+              "evaluation_wall_s": round(time.monotonic() - started, 1), "episodes_wall_s": round(sum(wall), 1),
+              "runs": str(runs), "episodes": [e for row in rows for e in docs[row]["episodes"]]}
+    write_outputs(result, Path(args.out), name)
+    print(f"eval {name}: {Path(args.out) / (name + '.md')} ({result['evaluation_wall_s']:.0f} s)")
     return result
 
 
@@ -116,8 +116,15 @@ def _table1(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.scenario) - set(SCENARIOS))
     if unknown or args.trials < 1:
         raise SystemExit(f"eval table1: scenarios must be among {SCENARIOS} (got {unknown}) and --trials >= 1")
-    doc = run_table1(args)
-    print(f"eval table1: {Path(args.out) / 'table1.md'} ({doc['evaluation_wall_s']:.0f} s)")
+    choose = oracle_backends if args.backends == "oracle" else learned_backends
+    rows: dict[str, tuple[str, Backends]] = {}
+    notes: list[str] = []
+    for mode in args.modes:
+        backends, why = choose(mode)
+        rows[mode] = (mode, backends)
+        notes += why
+    run_grid(args, "table1", rows, notes, {"title": "Table 1", "labels": {},
+                                           "paper": {"trials": PAPER_TRIALS, "successes": PAPER_TABLE1}})
     return 0
 
 
