@@ -34,7 +34,9 @@ from orchestrator.scheduler import BrainQuery
 from orchestrator.session import EpisodeOver, Session
 from trisystem.v1 import agent_pb2, common_pb2
 
-FRAME_TIMEOUT_S = 60.0  # wall seconds an agent may take to send a tick's observation before the episode fails
+# Wall seconds one tick may take (a frame that does not come, a model server down) before the episode ends as on the
+# wall clock's time limit: ``timeout``, or ``degraded`` while a server fails.
+STALL_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,7 @@ class LockstepSession(Session):
         self._in_flight: _InFlight | None = None
         self._planned = False  # dual: the Brain has answered for the next chunk
         self.held_ticks = 0  # ticks the agent held with nothing to execute
+        self._watchdog: asyncio.Timeout | None = None
 
     def _loops(self) -> list[Coroutine[Any, Any, None]]:
         return [self._tick_loop(), self._watch_link()]
@@ -66,7 +69,11 @@ class LockstepSession(Session):
     async def _episode(self) -> None:
         self._event("clock", clock="sim", control_hz=self._hz, charge=self.config.charge,
                     critic_every=self.config.critic_every, first_epoch=self._first_epoch)
-        await self._steps()  # the time limit counts ticks (``_tick_loop``), not wall seconds
+        try:  # the time limit counts ticks (``_tick_loop``); the wall clock only bounds one tick
+            async with asyncio.timeout(STALL_S) as self._watchdog:
+                await self._steps()
+        except TimeoutError:
+            raise EpisodeOver("timeout", f"tick {self.tick} took over {STALL_S:g} s of wall time") from None
 
     async def _tick_loop(self) -> None:
         limit = math.ceil(self.config.time_limit_s * self._hz - 1e-9)
@@ -82,14 +89,12 @@ class LockstepSession(Session):
                 self.held_ticks += 1
             self.link.send(agent_pb2.AgentDown(step=agent_pb2.Step(tick=self.tick)))
             self.tick += 1
+            assert self._watchdog is not None
+            self._watchdog.reschedule(asyncio.get_running_loop().time() + STALL_S)
 
     async def _frame(self) -> None:
         """Wait for the observation of the current tick."""
-        try:
-            async with asyncio.timeout(FRAME_TIMEOUT_S):
-                await self._until(lambda: self.link.latest is not None and self.link.latest.tick == self.tick)
-        except TimeoutError:
-            raise EpisodeOver("failed", f"no observation of tick {self.tick} within {FRAME_TIMEOUT_S:g} s") from None
+        await self._until(lambda: self.link.latest is not None and self.link.latest.tick == self.tick)
 
     async def _resolve(self) -> None:
         """Steps 1-4 of the module doc for the current tick."""

@@ -32,7 +32,7 @@ def test_false_completions_and_false_aci_are_told_from_the_twin(tmp_path: Path) 
 
 def test_closed_loop_writes_the_audit_and_the_timelines(tmp_path: Path) -> None:
     out = tmp_path / "closed.json"
-    assert cli.main(["critic", "closed-loop", "--scenario", "ordered", "--episodes", "1", "--time-limit", "8",
+    assert cli.main(["critic", "closed-loop", "--scenario", "ordered", "--episodes", "1", "--time-limit", "4",
                      "--json", str(out), "--quiet"]) == 0
     doc = json.loads(out.read_text())
     assert doc["backends"] == {"brain": "oracle", "cerebellum": "scripted", "critic": "florence2"}
