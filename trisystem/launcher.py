@@ -5,12 +5,14 @@
 and ``wait_ready`` returns once every model server's gRPC health says SERVING, the orchestrator's ``/api/health``
 answers and the agent is connected. The commands that use it are in ``trisystem.run``.
 
-Each child's output goes to ``$TRISYSTEM_HOME/runs/stack/<name>.log``.
+Each child's output goes to ``$TRISYSTEM_HOME/runs/stack/<name>.log``. On Linux every child dies with the process
+that started it (``PR_SET_PDEATHSIG``), so a launcher killed with SIGKILL leaves no server holding its ports.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import random
@@ -33,6 +35,7 @@ LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
 LEARNED_CEREBELLUM = REPO / "models" / "cerebellum" / "flow"
 TOKEN_ENV = "TRISYSTEM_TOKEN"
 HOME_ENV = "TRISYSTEM_HOME"
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class StackError(RuntimeError):
@@ -186,8 +189,33 @@ def robot_connected(config: StackConfig, robot_id: str | None = None) -> bool:
     return status == 200 and any(r.get("id") == wanted for r in robots or [])
 
 
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the kernel SIGKILL the child when the thread that spawned it dies (Linux's
+    ``PR_SET_PDEATHSIG``); None on other systems.
+
+    SIGKILL, not SIGTERM: a parent that died abruptly cannot wait for a graceful stop, and only an immediate exit
+    frees the ports at once for the next start. ``prctl`` is resolved here, in the parent, so the child runs no
+    library loading between ``fork`` and ``exec``.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+        if os.getppid() != parent:  # the parent died before prctl took effect: nobody would ever stop this child
+            os._exit(1)
+
+    return preexec
+
+
 class Stack:
-    """The five processes of the local stack, started and stopped together."""
+    """The five processes of the local stack, started and stopped together.
+
+    Children die with the thread that spawned them (``die_with_parent``): start and restart them from a thread that
+    lives as long as the stack, such as the main thread.
+    """
 
     def __init__(self, config: StackConfig, token: str) -> None:
         self.config = config
@@ -259,14 +287,20 @@ class Stack:
         with ch.log.open("ab") as log:
             # Own session: a Ctrl-C in the terminal reaches only the launcher, which stops children in order.
             ch.process = subprocess.Popen(ch.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                          env=env, cwd=self.config.home, start_new_session=True)
+                                          env=env, cwd=self.config.home, start_new_session=True,
+                                          preexec_fn=die_with_parent())
 
-    def restart(self, name: str, timeout: float = 60.0) -> None:
-        """Start child ``name`` again (after ``kill``) and wait until it is ready."""
+    def respawn(self, name: str) -> Child:
+        """Start child ``name`` again after it exited, without waiting for it to be ready."""
         ch = self.child(name)
         if ch.process is not None and ch.process.poll() is None:
             raise StackError(f"{name} is still running (pid {ch.process.pid})")
         self._spawn(ch)
+        return ch
+
+    def restart(self, name: str, timeout: float = 60.0) -> None:
+        """Start child ``name`` again (after ``kill``) and wait until it is ready."""
+        ch = self.respawn(name)
         deadline = time.monotonic() + timeout
         while not ch.ready():
             self._check_alive(ch)

@@ -2,8 +2,11 @@
 REST API (``start_task``, ``wait_task``, ``run_episode``), which the benchmarks and the evaluation reuse.
 
 ``trisystem up`` starts the stack (``trisystem.launcher.Stack``), waits until it is ready, then keeps it running
-until Ctrl-C or SIGTERM and stops it. ``trisystem run --scenario fallen --mode tri --seed 0`` uses a running stack,
-or brings one up itself and shuts down what it started; it starts one task through the REST API (``POST
+and restarts a child that exits (``trisystem.supervisor``) until Ctrl-C or SIGTERM, in start-up or later, and
+stops it; killed outright, it takes its children with it (``trisystem.launcher.die_with_parent``).
+
+``trisystem run --scenario fallen --mode tri --seed 0`` uses a running stack, or brings one up itself and shuts
+down what it started; it starts one task through the REST API (``POST
 /api/tasks`` with the bearer token), waits for the episode's end, writes the timeline PNG next to the
 orchestrator's trace, summary and head-camera video in ``runs/<id>/``, and prints the outcome and the folder.
 """
@@ -178,42 +181,51 @@ def _say(line: str) -> None:
     print(f"trisystem: {line}", flush=True)
 
 
+class _Stopped(Exception):
+    """SIGTERM or SIGINT reached ``trisystem up``, in start-up or while it serves."""
+
+
+def _stop_on_signal(signum: int, frame: object) -> None:
+    # Raised, not flagged: start-up must end at once too, not once every child is ready. Further signals are ignored
+    # so that none cuts the stop short (it is bounded: SIGKILL after a few seconds).
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_IGN)
+    raise _Stopped(signal.Signals(signum).name)
+
+
 def _up(args: argparse.Namespace) -> int:
+    from trisystem.supervisor import Supervisor
+
     config = _config(args)
     if orchestrator_up(config):
         print(f"trisystem up: an orchestrator already answers at {config.http_url}", file=sys.stderr)
         return 1
     stack = Stack(config, control_token(config.home))
-    stopping = False
-
-    def _stop(signum: int, frame: object) -> None:
-        nonlocal stopping
-        stopping = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    supervisor: Supervisor | None = None
+    signal.signal(signal.SIGTERM, _stop_on_signal)
+    signal.signal(signal.SIGINT, _stop_on_signal)
     try:
         stack.start()
+        for ch in stack.children:
+            _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
         took = stack.wait_ready(progress=_say)
         _say(f"all five processes ready in {took:.1f} s (brain: {config.brain_backend}, cerebellum: "
              f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
-        for ch in stack.children:
-            _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
         _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
-        reported: set[str] = set()
-        while not stopping:
-            for ch in stack.dead():
-                if ch.name not in reported:
-                    reported.add(ch.name)
-                    _say(f"warning: {ch.name} exited with code {ch.process.returncode}; see {ch.log}")
-            time.sleep(0.5)
+        supervisor = Supervisor(stack, say=_say)
+        while True:
+            supervisor.poll()
+            time.sleep(0.25)
+    except _Stopped as e:
+        _say(f"{e}: stopping")
     except StackError as e:
         print(f"trisystem up: {e}", file=sys.stderr)
         return 1
     finally:
         t0 = time.monotonic()
         stack.stop()
-        _say(f"stopped in {time.monotonic() - t0:.1f} s")
+        restarts = f"; restarts: {supervisor.summary()}" if supervisor is not None else ""
+        _say(f"stopped in {time.monotonic() - t0:.1f} s{restarts}")
     return 0
 
 
