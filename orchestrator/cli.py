@@ -57,6 +57,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--act-deadline", type=float, default=Deadlines.act, help="Cerebellum.Act deadline, s")
     parser.add_argument("--evaluate-deadline", type=float, default=Deadlines.evaluate,
                         help="Critic.Evaluate deadline, s")
+    parser.add_argument("--link-silence", type=float, default=OrchestratorConfig.link_silence_s,
+                        help="seconds a robot's stream may stay silent before another agent with its id may replace "
+                        "it (until then a second agent with that id is refused)")
     parser.add_argument("--no-report", action="store_true",
                         help="write only trace.jsonl and summary.json (no head video, no timeline PNG)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
@@ -81,7 +84,7 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
                                   aci_confirm=args.aci_confirm, aci_window=args.aci_window),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon),
-        reports=not args.no_report,
+        reports=not args.no_report, link_silence_s=args.link_silence,
     )
 
 

@@ -23,6 +23,7 @@ class RobotLink:
         self.id = hello.robot_id
         self.peer = peer
         self.connected_at = time.time()
+        self._heard = time.monotonic()  # when the agent last sent anything
         self.latest: common_pb2.Observation | None = None
         # The highest plan epoch sent to or reported by this robot. The agent never lowers its epoch floor, so a
         # new episode (or a new connection of the same robot) must continue above it, never restart at 0.
@@ -42,6 +43,7 @@ class RobotLink:
 
     def deliver_observation(self, observation: common_pb2.Observation) -> None:
         """A new observation arrived: it becomes the latest."""
+        self._heard = time.monotonic()
         self.latest = observation
         self.epoch = max(self.epoch, int(observation.epoch_executing))
         if self.on_observation is not None:
@@ -49,9 +51,14 @@ class RobotLink:
 
     def deliver_report(self, report: agent_pb2.AgentReport) -> None:
         """A report arrived from the agent."""
+        self._heard = time.monotonic()
         self.epoch = max(self.epoch, int(report.epoch))
         if self.on_report is not None:
             self.on_report(report)
+
+    def silent_for(self) -> float:
+        """Seconds since the agent last sent anything (its hello, an observation or a report)."""
+        return time.monotonic() - self._heard
 
     def close(self) -> None:
         """The stream ended: wake the writer and anyone waiting on ``closed``."""

@@ -12,7 +12,6 @@ import dataclasses
 import importlib
 import importlib.util
 import os
-import re
 import secrets
 import time
 from collections.abc import AsyncIterator
@@ -23,7 +22,7 @@ from typing import Any
 import grpc
 import grpc.aio
 
-from orchestrator import metrics
+from orchestrator import admission, metrics
 from orchestrator.clients import MAX_MESSAGE_BYTES, Deadlines, Endpoints, ModelClients
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
@@ -55,6 +54,11 @@ class OrchestratorConfig:
     task: str = "arrange_tableware"  # the vocabulary of memory strings and subtasks
     tasks_kept: int = 500  # finished tasks kept in memory for the API (their run dirs stay on disk)
     reports: bool = True  # head-camera video and timeline PNG per run (orchestrator.report), where available
+    link_silence_s: float = 5.0  # a robot's stream silent this long may be taken over by a new one (admission)
+
+    def __post_init__(self) -> None:
+        if not self.link_silence_s > 0:
+            raise ValueError(f"link_silence_s must be > 0, got {self.link_silence_s}")
 
 
 class Orchestrator:
@@ -221,8 +225,12 @@ class Orchestrator:
             del self._sessions[tid]
             del self._runners[tid]
 
-    def register(self, link: RobotLink) -> None:
-        """An agent said hello. A robot that reconnects replaces its old stream."""
+    def register(self, link: RobotLink) -> admission.Refusal | None:
+        """An agent said hello: register it, or return why it is refused (its robot id is held by a live stream).
+        A stream that fell silent is replaced."""
+        refusal = admission.duplicate_refusal(link.id, self._links, self.config.link_silence_s)
+        if refusal is not None:
+            return refusal
         old = self._links.get(link.id)
         if old is not None:
             old.close()
@@ -230,6 +238,7 @@ class Orchestrator:
         link.epoch = max(link.epoch, self._epochs.get(link.id, 0))
         self._links[link.id] = link
         self.hub.publish({"type": "robot", "robot": link.id, "connected": True, "t": 0.0})
+        return None
 
     def unregister(self, link: RobotLink) -> None:
         """An agent's stream ended."""
@@ -252,13 +261,14 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             first = await anext(aiter(request_iterator))
         except StopAsyncIteration:
             return
-        if first.WhichOneof("msg") != "hello":
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message on AgentLink must be a hello")
-        problem = _hello_problem(first.hello)
-        if problem:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad hello: {problem}")
-        link = RobotLink(first.hello, peer=context.peer())
-        self.orch.register(link)
+        refusal = admission.hello_refusal(first)
+        if refusal is None:
+            link = RobotLink(first.hello, peer=context.peer())
+            refusal = self.orch.register(link)
+        if refusal is not None:
+            admission.record(refusal, first.hello.robot_id, context.peer())
+            await context.abort(refusal.code, refusal.message)  # raises: the stream ends with this status
+        await context.send_initial_metadata((defaults.LINK_ACCEPTED_HEADER,))
         reader = asyncio.create_task(self._read(request_iterator, link))
         try:
             async for message in link.outgoing():
@@ -292,16 +302,6 @@ def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:
     histogram = metrics.CONTROL_PERIOD_SECONDS.labels(robot=robot)
     for period in stats.periods:
         histogram.observe(period)
-
-
-def _hello_problem(hello: agent_pb2.AgentHello) -> str:
-    if not hello.robot_id:
-        return "robot_id is empty"
-    if not re.fullmatch(r"[A-Za-z0-9_.\-]{1,64}", hello.robot_id):
-        return f"robot_id {hello.robot_id!r} must be 1-64 letters, digits, '_', '.' or '-'"
-    if hello.action_dim < 0 or hello.state_dim < 0:
-        return f"negative dimensions: state_dim {hello.state_dim}, action_dim {hello.action_dim}"
-    return ""
 
 
 def _task_id(robot: str) -> str:

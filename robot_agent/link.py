@@ -4,6 +4,11 @@ Upward the stream carries an ``AgentHello`` first, then reports (queued, never d
 observations from a latest-only mailbox: a new observation replaces one not yet sent, so the orchestrator never
 receives a stale frame after a fresh one was captured. gRPC sends one message at a time, so the mailbox fills only
 while the previous message is on the wire. Downward messages go to a callback on the link thread.
+
+The orchestrator accepts a hello by sending the stream's headers with ``defaults.LINK_ACCEPTED_HEADER``, or
+refuses it with a status that says why (a robot id already connected, a bad hello). A refused agent logs that
+reason and redials with exponential backoff up to ``refused_backoff_max_s``; it never counts as connected, so it
+never reports the link lost.
 """
 
 from __future__ import annotations
@@ -24,6 +29,9 @@ log = logging.getLogger(__name__)
 
 # Three raw 224² frames are ≈450 kB; leave room for larger cameras.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+# Ends of a stream before acceptance that are no refusal: the orchestrator was unreachable, or we hung up.
+_NOT_REFUSALS = frozenset({grpc.StatusCode.OK, grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED,
+                           grpc.StatusCode.DEADLINE_EXCEEDED})
 
 
 @dataclass(frozen=True)
@@ -33,9 +41,21 @@ class LinkConfig:
     target: str = defaults.address(defaults.LINK_PORT)
     backoff_initial_s: float = 0.2
     backoff_max_s: float = 5.0
+    refused_backoff_max_s: float = 30.0  # a refusal (e.g. a robot id already connected) rarely clears at once
     connect_timeout_s: float = 2.0
     keepalive_s: float = 20.0  # HTTP/2 pings detect a silently dead peer between hosts
     max_reports: int = 256  # queued reports beyond this drop the oldest (only while the stream is slow)
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Why the orchestrator refused this agent's hello: the gRPC status it answered."""
+
+    code: grpc.StatusCode
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.code.name}: {self.detail}"
 
 
 class AgentLinkClient:
@@ -56,7 +76,9 @@ class AgentLinkClient:
         self._connected = threading.Event()
         self._thread: threading.Thread | None = None
         self._call: grpc.Future | None = None
-        self.connections = 0  # successful stream starts, for tests and logs
+        self.connections = 0  # streams the orchestrator accepted, for tests and logs
+        self.refusals = 0  # hellos the orchestrator refused
+        self.refusal: Refusal | None = None  # the latest refusal, None once a stream is accepted
         self.observations_sent = 0
         self.observations_replaced = 0
 
@@ -156,14 +178,19 @@ class AgentLinkClient:
                 backoff = self.config.backoff_initial_s
             if self._stop.is_set():
                 break
+            refused = self.refusal is not None
             delay = backoff * (0.75 + 0.5 * random.random())  # jitter so many robots do not redial in lockstep
-            log.info("agent link down; redialing %s in %.2f s", self.config.target, delay)
+            if refused:
+                log.warning("the orchestrator at %s refused this agent: %s; redialing in %.1f s", self.config.target,
+                            self.refusal, delay)
+            else:
+                log.info("agent link down; redialing %s in %.2f s", self.config.target, delay)
             self._stop.wait(delay)
-            backoff = min(self.config.backoff_max_s, backoff * 2)
+            cap = self.config.refused_backoff_max_s if refused else self.config.backoff_max_s
+            backoff = min(cap, backoff * 2)
 
     def _serve_one_stream(self) -> bool:
-        """Run one stream until it ends; True if it was established."""
-        established = False
+        """Run one stream until it ends; True if the orchestrator accepted it (``refusal`` says why not)."""
         with self._channel() as channel:
             try:
                 grpc.channel_ready_future(channel).result(timeout=self.config.connect_timeout_s)
@@ -175,13 +202,20 @@ class AgentLinkClient:
                 self._reports.clear()  # reports of a previous stream mean nothing to a new session
                 self._observation = None
             stub = agent_pb2_grpc.AgentLinkStub(channel)
-            self._call = stub.Connect(self._requests(stream_id))
+            self._call = call = stub.Connect(self._requests(stream_id))
+            accepted = False
             try:
-                established = True
+                accepted = defaults.LINK_ACCEPTED_HEADER in tuple(call.initial_metadata() or ())
+                if not accepted:  # the status of a refusal comes without headers
+                    if call.code() not in _NOT_REFUSALS:
+                        self.refusals += 1
+                        self.refusal = Refusal(call.code(), call.details() or "")
+                    return False
+                self.refusal = None
                 self.connections += 1
                 self._connected.set()
                 self._on_connection(True)
-                for down in self._call:
+                for down in call:
                     self._on_message(down)
                 log.info("orchestrator closed the agent link")
             except grpc.RpcError as e:
@@ -193,5 +227,6 @@ class AgentLinkClient:
                     self._stream_id += 1  # ends this stream's request generator
                     self._cond.notify_all()
                 self._call = None
-                self._on_connection(False)
-        return established
+                if accepted:
+                    self._on_connection(False)
+        return accepted

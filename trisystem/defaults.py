@@ -14,3 +14,8 @@ ROBOT_ID = "twin-0"  # the robot of a local twin stack
 def address(port: int, host: str = HOST) -> str:
     """``host:port``."""
     return f"{host}:{port}"
+
+
+# The header the orchestrator sends on an AgentLink stream once it accepted the agent's hello; a refusal comes as a
+# status without it (``orchestrator.admission``, ``robot_agent.link``).
+LINK_ACCEPTED_HEADER = ("trisystem-link", "accepted")

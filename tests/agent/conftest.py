@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from robot_agent.robot import Robot, RobotSpec
+from trisystem import defaults
 from trisystem.observation import RobotObservation
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
@@ -138,6 +139,7 @@ class _Servicer(agent_pb2_grpc.AgentLinkServicer):
         self.owner = owner
 
     async def Connect(self, request_iterator, context):
+        await context.send_initial_metadata((defaults.LINK_ACCEPTED_HEADER,))  # accepts every hello
         owner = self.owner
         queue: asyncio.Queue = asyncio.Queue()
         owner._queue = queue
