@@ -111,10 +111,12 @@ def test_a_second_agent_with_a_connected_robot_id_is_refused_with_its_reason(orc
         # The first agent kept its stream all along.
         assert "link lost" not in (home / "agent1.log").read_text()
         assert _robots(config)[ROBOT]["connected_at"] == connected_at
-        # The orchestrator logged and counted each refusal, naming the robot id.
+        # The orchestrator logged and counted each refusal, naming the robot id (one more than the agent logged
+        # when the agent was stopped between a refusal and its log line).
         orchestrator_log = (home / "orchestrator.log").read_text()
-        assert orchestrator_log.count(f"(robot id '{ROBOT}'): robot id '{ROBOT}' is already connected") == len(refusals)
-        assert _refusals_metric(config, ROBOT) == len(refusals)
+        logged = orchestrator_log.count(f"(robot id '{ROBOT}'): robot id '{ROBOT}' is already connected")
+        assert logged in (len(refusals), len(refusals) + 1)
+        assert _refusals_metric(config, ROBOT) == logged
 
         # Once the first agent has gone, a refused agent gets in at its next try.
         client = AgentLinkClient(LinkConfig(target=f"{config.host}:{config.link_port}", refused_backoff_max_s=0.5),
