@@ -19,13 +19,20 @@ class EventHub:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self.queue_size = queue_size
         self._queues: dict[asyncio.Queue[Event | None], str | None] = {}  # queue -> the task it follows
+        self._listeners: list[Callable[[Event], None]] = []
 
     @property
     def subscribers(self) -> int:
         return len(self._queues)
 
+    def listen(self, listener: Callable[[Event], None]) -> None:
+        """Call ``listener`` with every event as it is published (in ``publish``: it must be quick)."""
+        self._listeners.append(listener)
+
     def publish(self, event: Event) -> None:
-        """Hand ``event`` to every subscriber that follows its task (or all tasks)."""
+        """Hand ``event`` to every listener, and to every subscriber that follows its task (or all tasks)."""
+        for listener in self._listeners:
+            listener(event)
         for q, task_id in self._queues.items():
             if task_id is not None and event.get("task") != task_id:
                 continue

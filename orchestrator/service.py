@@ -2,7 +2,8 @@
 
 ``Orchestrator`` is the control API documented in ``orchestrator.tasks`` (the REST panel is built on it). It lives in
 one asyncio loop: ``await orch.start(host, port)`` serves ``AgentLink`` (agents dial in, one stream per robot, the
-first message a hello), ``await orch.shutdown()`` stops every task and the server.
+first message a hello), ``await orch.shutdown()`` stops every task and the server. The task table persists in
+``<home>/runs/tasks.sqlite3`` (``orchestrator.store``), so a restarted orchestrator still lists earlier tasks.
 """
 
 from __future__ import annotations
@@ -11,8 +12,10 @@ import asyncio
 import dataclasses
 import importlib
 import importlib.util
+import logging
 import os
 import secrets
+import sqlite3
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -22,18 +25,20 @@ from typing import Any
 import grpc
 import grpc.aio
 
-from orchestrator import admission, metrics
+from orchestrator import admission, metrics, store
 from orchestrator.clients import MAX_MESSAGE_BYTES, Deadlines, Endpoints, ModelClients
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
 from orchestrator.recorder import FrameSink, RunRecorder
 from orchestrator.scheduler import Scheduler, SchedulerConfig
 from orchestrator.session import HEAD_CAMERA, Session, SessionConfig
+from orchestrator.store import TaskStore
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from trisystem import codec, defaults, vocabulary
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 JPEG_QUALITY = 85
+log = logging.getLogger(__name__)
 
 
 def trisystem_home() -> Path:
@@ -52,7 +57,7 @@ class OrchestratorConfig:
     session: SessionConfig = field(default_factory=SessionConfig)
     home: Path | None = None  # None: trisystem_home() when a task starts
     task: str = "arrange_tableware"  # the vocabulary of memory strings and subtasks
-    tasks_kept: int = 500  # finished tasks kept in memory for the API (their run dirs stay on disk)
+    tasks_kept: int = 500  # finished tasks kept for the API, in memory and in the store (their run dirs stay on disk)
     reports: bool = True  # head-camera video and timeline PNG per run (orchestrator.report), where available
     link_silence_s: float = 5.0  # a robot's stream silent this long may be taken over by a new one (admission)
 
@@ -70,6 +75,8 @@ class Orchestrator:
         self.hub = EventHub()
         self._links: dict[str, RobotLink] = {}
         self._sessions: dict[str, Session] = {}
+        self._past: dict[str, TaskStatus] = {}  # tasks of the orchestrator's earlier runs, from the store
+        self._store: TaskStore | None = None
         self._runners: dict[str, asyncio.Task[TaskStatus]] = {}
         self._busy: dict[str, str] = {}  # robot -> running task id
         self._epochs: dict[str, int] = {}  # robot -> highest epoch of its past connections
@@ -80,7 +87,11 @@ class Orchestrator:
 
     # ----------------------------------------------------------------------------------------------- process
     async def start(self, host: str = "127.0.0.1", port: int = defaults.LINK_PORT) -> int:
-        """Open the model-server channels and serve AgentLink on ``host:port`` (0 picks a port); the bound port."""
+        """Read the task store, open the model-server channels and serve AgentLink on ``host:port`` (0 picks a
+        port); the bound port."""
+        self._store = TaskStore(self._home() / "runs" / store.STORE_NAME)
+        self._past = {status.id: status for status in self._store.recover(self.config.tasks_kept)}
+        self.hub.listen(self._persist)
         self._clients = ModelClients(self.config.endpoints, self.config.deadlines)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                                                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
@@ -106,6 +117,9 @@ class Orchestrator:
         if self._clients is not None:
             await self._clients.close()
         self.hub.close()
+        if self._store is not None:
+            self._store.close()
+            self._store = None
 
     # ----------------------------------------------------------------------------------------------- control API
     async def start_task(self, request: TaskRequest) -> str:
@@ -122,7 +136,7 @@ class Orchestrator:
         if request.time_limit_s is not None:
             session_config = dataclasses.replace(session_config, time_limit_s=request.time_limit_s)
         task_id = _task_id(request.robot)
-        run_dir = (self.config.home or trisystem_home()) / "runs" / task_id
+        run_dir = self._home() / "runs" / task_id
         status = TaskStatus(id=task_id, robot=request.robot, instruction=request.instruction, mode=request.mode,
                             scenario=request.scenario, seed=int(request.seed), run_dir=str(run_dir))
         session = Session(status, link, self._clients, scheduler, self._recorder(run_dir), session_config,
@@ -130,11 +144,14 @@ class Orchestrator:
         self._sessions[task_id] = session
         self._busy[request.robot] = task_id
         self._runners[task_id] = asyncio.create_task(self._run(session), name=f"task {task_id}")
+        self._save(status)
         self._forget_old_tasks()
         return task_id
 
     async def stop_task(self, task_id: str) -> TaskStatus:
         """Stop a task and wait until it has ended; a finished task is returned as it is."""
+        if task_id in self._past:
+            return _snapshot(self._past[task_id])
         session = self._session(task_id)
         session.stop()
         runner = self._runners.get(task_id)
@@ -143,11 +160,14 @@ class Orchestrator:
         return _snapshot(session.status)
 
     def tasks(self) -> list[TaskStatus]:
-        """Every task kept, newest first."""
-        return [_snapshot(s.status) for s in reversed(self._sessions.values())]
+        """Every task kept, newest first (those of earlier runs after this run's)."""
+        return ([_snapshot(s.status) for s in reversed(self._sessions.values())]
+                + [_snapshot(status) for status in self._past.values()])
 
     def task(self, task_id: str) -> TaskStatus:
         """One task; ``UnknownTask``."""
+        if task_id in self._past:
+            return _snapshot(self._past[task_id])
         return _snapshot(self._session(task_id).status)
 
     def robots(self) -> list[RobotInfo]:
@@ -205,6 +225,22 @@ class Orchestrator:
             if self._busy.get(session.robot) == session.status.id:
                 del self._busy[session.robot]
 
+    def _home(self) -> Path:
+        return self.config.home or trisystem_home()
+
+    def _persist(self, event: dict[str, Any]) -> None:
+        """An event was published: write its task's row again if the event changed what the status shows."""
+        if event.get("type") in store.PERSISTED_EVENTS and (session := self._sessions.get(event.get("task", ""))):
+            self._save(session.status)
+
+    def _save(self, status: TaskStatus) -> None:
+        if self._store is None:  # shut down while a task still ends
+            return
+        try:
+            self._store.save(status)
+        except sqlite3.Error as e:  # the task runs on; only its row after a crash is older
+            log.error("cannot save task %s to %s: %s", status.id, self._store.path, e)
+
     def _recorder(self, run_dir: Path) -> RunRecorder:
         """Trace and summary always; the head video and timeline through ``orchestrator.report`` if enabled."""
         if not self.config.reports or importlib.util.find_spec("orchestrator.report") is None:
@@ -224,6 +260,8 @@ class Orchestrator:
         for tid in finished[:max(0, len(self._sessions) - self.config.tasks_kept)]:
             del self._sessions[tid]
             del self._runners[tid]
+        for tid in list(self._past)[max(0, self.config.tasks_kept - len(self._sessions)):]:
+            del self._past[tid]
 
     def register(self, link: RobotLink) -> admission.Refusal | None:
         """An agent said hello: register it, or return why it is refused (its robot id is held by a live stream).

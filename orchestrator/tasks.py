@@ -7,7 +7,9 @@ The ``orchestrator.service.Orchestrator`` object (running in the asyncio loop of
   ``ValueError`` (bad request: empty instruction, negative seed, bad time limit, unknown mode).
 - ``await orch.stop_task(task_id) -> TaskStatus``: stop a task (the robot holds); a finished task is returned as it
   is. Raises ``UnknownTask``.
-- ``orch.tasks() -> list[TaskStatus]`` (newest first), ``orch.task(task_id) -> TaskStatus`` (``UnknownTask``).
+- ``orch.tasks() -> list[TaskStatus]`` (newest first), ``orch.task(task_id) -> TaskStatus`` (``UnknownTask``). Tasks
+  persist in ``<home>/runs/tasks.sqlite3`` (``orchestrator.store``): after a restart, the tasks of earlier runs are
+  listed too, and one that was running when the orchestrator died reads ``interrupted``.
 - ``orch.robots() -> list[RobotInfo]``: the connected agents.
 - ``orch.latest_frame(robot) -> bytes | None``: the latest head-camera (``cam_high``) frame as JPEG, None if the robot
   has sent none (``UnknownRobot`` if not connected).
@@ -38,10 +40,11 @@ from trisystem import defaults
 __all__ = ["Mode", "TaskRequest", "TaskStatus", "TaskState", "RobotInfo", "RobotBusy", "UnknownRobot",
            "UnknownTask", "TERMINAL_STATES"]
 
-TaskState = Literal["pending", "running", "succeeded", "failed", "stopped", "timeout", "degraded"]
+TaskState = Literal["pending", "running", "succeeded", "failed", "stopped", "timeout", "degraded", "interrupted"]
 # A task in one of these states is over; "degraded" is live (a model server is failing, the robot holds) and is also
-# the outcome of an episode that ran out of time while degraded.
-TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "failed", "stopped", "timeout"})
+# the outcome of an episode that ran out of time while degraded. "interrupted": the orchestrator died while the task
+# ran (a restarted orchestrator reports it so, see ``orchestrator.store``).
+TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "failed", "stopped", "timeout", "interrupted"})
 
 
 class UnknownRobot(KeyError):
