@@ -186,9 +186,10 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
 
     Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
-    once the episode ran) are attached before the episode's rows are written. The dataset's files are closed every
-    ``batch`` episodes, so a collection killed midway keeps every finished batch; ``resume`` skips the
-    (scenario, seed) pairs the dataset already holds and appends the rest.
+    once the episode ran) are attached before the episode's rows are written. Each finished episode is in the
+    dataset at once, so a collection killed midway keeps every finished episode (``DatasetWriter``); the writer is
+    closed every ``batch`` episodes, and each batch's episodes share files. ``resume`` skips the (scenario, seed)
+    pairs the dataset already holds and appends the rest.
     """
     from tqdm import tqdm
 
@@ -309,7 +310,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--resume", action="store_true",
                    help="skip the (scenario, seed) pairs DIR already holds and append the rest")
     p.add_argument("--batch", type=_positive_int, default=10, metavar="N",
-                   help="close the dataset's files every N episodes (what a killed collection keeps)")
+                   help="episodes that share the dataset's files (a killed collection keeps every finished one)")
     p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",

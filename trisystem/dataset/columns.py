@@ -164,6 +164,13 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def write_table_atomic(table: pa.Table, path: Path) -> None:
+    """Write a parquet file under a temporary name and rename it: a crash leaves the old file or the new one."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
 def read_episode_table(root: Path) -> pa.Table:
     paths = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not paths:

@@ -4,6 +4,7 @@ and ``DatasetUnion`` (several read as one, episodes numbered in order), which ev
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from trisystem.dataset import recording
 from trisystem.dataset.columns import (
     CODEBASE_VERSION,
     GT_SOURCE,
@@ -90,13 +92,22 @@ class Episode:
 
 
 class LeRobotDataset:
-    """Reader of a LeRobot v3.0 dataset directory written by :class:`DatasetWriter` (or by LeRobot itself)."""
+    """Reader of a LeRobot v3.0 dataset directory written by :class:`DatasetWriter` (or by LeRobot itself).
+
+    ``interrupted``: the episode a writer was recording when it died (its partial frames are not in the dataset, the
+    episodes before it are), announced with an ``InterruptedRecordingWarning``; None after a clean recording.
+    """
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         info_path = self.root / INFO_PATH
+        self.interrupted: recording.Recording | None = recording.interrupted(self.root)
         if not info_path.exists():
-            raise FileNotFoundError(f"{self.root} is not a LeRobot dataset ({INFO_PATH} missing)")
+            why = f": {self.interrupted.describe()}" if self.interrupted is not None else ""
+            raise FileNotFoundError(f"{self.root} is not a LeRobot dataset ({INFO_PATH} missing){why}")
+        if self.interrupted is not None:
+            warnings.warn(f"{self.root}: {self.interrupted.describe()}", recording.InterruptedRecordingWarning,
+                          stacklevel=2)
         self.info: dict[str, Any] = json.loads(info_path.read_text())
         if self.info.get("codebase_version") != CODEBASE_VERSION:
             raise ValueError(f"{self.root}: codebase_version {self.info.get('codebase_version')!r}, "
@@ -209,6 +220,9 @@ class DatasetUnion:
             raise ValueError(f"datasets disagree on cameras: {sorted(cams)}")
         self.cameras: tuple[str, ...] = self.parts[0].cameras
         self._index = [(k, i) for k, p in enumerate(self.parts) for i in range(p.num_episodes)]
+        # The episodes being recorded when a writer died, by dataset (their partial frames are not in it).
+        self.interrupted: dict[Path, recording.Recording] = {
+            p.root: p.interrupted for p in self.parts if p.interrupted is not None}
 
     @property
     def num_episodes(self) -> int:

@@ -1,9 +1,16 @@
 """``DatasetWriter``: episodes into a LeRobot v3.0 dataset directory, video frames streamed to the encoders as they
-arrive so that memory stays flat over a long collection; only an episode's low-dimensional rows wait for its end."""
+arrive so that memory stays flat over a long collection; only an episode's low-dimensional rows wait for its end.
+
+Every episode is in the metadata as soon as it ends: it is written to its own data and video files and the metadata
+is committed (each file replaced atomically), and ``close`` packs the episodes into shared files
+(``trisystem.dataset.pack``). A writer killed at any moment, even with SIGKILL, leaves a dataset that opens with
+every finished episode; the episode it was recording is dropped, and said so (``trisystem.dataset.recording``).
+"""
 
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from trisystem import vocabulary
+from trisystem.dataset import pack, recording
 from trisystem.dataset.columns import (
     CODEBASE_VERSION,
     DATA_PATH,
@@ -32,6 +40,7 @@ from trisystem.dataset.columns import (
     subtask_index,
     video_key,
     write_json_atomic,
+    write_table_atomic,
 )
 from trisystem.dataset.stats import ImageStats, RunningStats, stats_from_episode_rows
 from trisystem.video import Mp4Writer
@@ -47,8 +56,6 @@ class _EpisodeBuffer:
     anomalies: list[bool] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)
     image_stats: dict[str, ImageStats] = field(default_factory=dict)
-    video_from: dict[str, int] = field(default_factory=dict)
-
 
 
 class DatasetWriter:
@@ -62,6 +69,8 @@ class DatasetWriter:
             w.end_episode(scenario="ordered", seed=0, success=True)
 
     ``append=True`` adds episodes to an existing dataset (new data/video/episode files; existing files untouched).
+    One writer at a time: a dataset another live writer records into is a ``RuntimeError``. What a writer that died
+    left behind (the files of its partial episode) is deleted, with an ``InterruptedRecordingWarning``.
     """
 
     def __init__(self, root: str | Path, config: DatasetConfig | None = None, append: bool = False) -> None:
@@ -72,29 +81,32 @@ class DatasetWriter:
         self._stats: dict[str, RunningStats] = {}
         self._ep: _EpisodeBuffer | None = None
         self._closed = False
-        if (self.root / INFO_PATH).exists():
-            if not append:
-                raise FileExistsError(f"{self.root} already holds a dataset; pass append=True to add episodes")
-            self._load_existing(config)
+        marked = recording.current(self.root)
+        if marked is not None and marked.live:
+            raise RuntimeError(f"{self.root} is being recorded by another writer (pid {marked.pid} on {marked.host})")
+        existing = (self.root / INFO_PATH).exists()
+        if existing and not append:
+            raise FileExistsError(f"{self.root} already holds a dataset; pass append=True to add episodes")
+        if existing:
+            rows = self._load_existing(config)
         else:
-            if self.root.exists() and any(self.root.iterdir()):
-                raise FileExistsError(f"{self.root} is not empty and holds no dataset ({INFO_PATH} missing)")
+            rows = []
             self.config = config or DatasetConfig()
             self._prior_episodes = 0
             self._prior_frames = 0
             self._data_file_n = 0
             self._video_file_n = 0
             self._episodes_file_n = 0
+        if existing or marked is not None:
+            self._drop_leftovers(rows, marked)
+        if not existing and self.root.exists() and any(self.root.iterdir()):
+            raise FileExistsError(f"{self.root} is not empty and holds no dataset ({INFO_PATH} missing)")
         self._schema = frame_schema(len(self.config.joint_names))
-        self._data_writer: pq.ParquetWriter | None = None
-        self._data_path: Path | None = None
-        self._data_episodes = 0  # episodes in the open data file
-        self._videos: dict[str, Mp4Writer] = {}
-        self._video_episodes = 0  # episodes in the open video files
+        self._videos: dict[str, Mp4Writer] = {}  # the open episode's video files
 
     # --- lifecycle -------------------------------------------------------------------------------------------
 
-    def _load_existing(self, config: DatasetConfig | None) -> None:
+    def _load_existing(self, config: DatasetConfig | None) -> list[dict[str, Any]]:
         info = json.loads((self.root / INFO_PATH).read_text())
         if info.get("codebase_version") != CODEBASE_VERSION:
             raise ValueError(f"cannot append to a {info.get('codebase_version')} dataset, only {CODEBASE_VERSION}")
@@ -127,14 +139,31 @@ class DatasetWriter:
         self._episodes_file_n = 1 + max(r["meta/episodes/chunk_index"] * self.config.chunks_size
                                         + r["meta/episodes/file_index"] for r in rows)
         self._stats = stats_from_episode_rows(rows, list(feature_spec(self.config)))
+        return rows
+
+    def _drop_leftovers(self, rows: list[dict[str, Any]], marked: recording.Recording | None) -> None:
+        """Delete the files no episode points to (the partial episode of a writer that died, or its unfinished
+        packing) and the mark it left, saying so."""
+        stale = pack.unreferenced_files(self.root, rows, self.config)
+        for path in stale:
+            remove_file(path, self.root)
+        for top in ("data", "videos"):  # and the folders of files an encoder had not yet begun
+            for folder in sorted((self.root / top).glob("**/"), key=lambda p: len(p.parts), reverse=True):
+                if not any(folder.iterdir()):
+                    folder.rmdir()
+        if marked is not None:
+            recording.unmark(self.root)
+            warnings.warn(f"{self.root}: {marked.describe()}; deleted {len(stale)} files of it",
+                          recording.InterruptedRecordingWarning, stacklevel=3)
+        elif stale:
+            warnings.warn(f"{self.root}: deleted {len(stale)} files no episode points to (an interrupted writer's)",
+                          recording.InterruptedRecordingWarning, stacklevel=3)
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None and self._ep is not None:
-            self._ep = None  # an episode cut short by an error is not recorded
-        self.close()
+        self.close()  # an episode cut short by an error is not recorded
 
     @property
     def num_episodes(self) -> int:
@@ -155,9 +184,12 @@ class DatasetWriter:
             raise RuntimeError("previous episode not ended; call end_episode() first")
         task = task or self._vocab.instruction
         self._tasks.setdefault(task, len(self._tasks))
+        recording.mark(self.root, self.num_episodes)  # before any of its files exists
         self._ep = _EpisodeBuffer(task=task, image_stats={c: ImageStats() for c in self.config.cameras})
-        self._open_files()
-        self._ep.video_from = {c: v.frames for c, v in self._videos.items()}
+        n = self._video_file_n + len(self._episodes)
+        self._videos = {cam: Mp4Writer(pack.video_path(self.root, cam, n, self.config), self.config.fps,
+                                       self.config.image_size, self.config.image_size, codec=self.config.codec,
+                                       crf=self.config.crf, gop=self.config.gop) for cam in self.config.cameras}
         return self.num_episodes
 
     def add_frame(self, state: np.ndarray, action: np.ndarray, images: Mapping[str, np.ndarray],
@@ -244,9 +276,13 @@ class DatasetWriter:
             "anomaly_gt": pa.array(ep.anomalies, type=pa.bool_()),
             "fault_gt": pa.array(ep.faults, type=pa.string()),
         }, schema=self._schema)
-        self._data_writer.write_table(table)
-        self._data_episodes += 1
-        self._video_episodes += 1
+        segment = len(self._episodes)  # this session's episode number: its files' numbers until close packs them
+        data_path = pack.data_path(self.root, self._data_file_n + segment, self.config)
+        data_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, data_path)
+        for video in self._videos.values():
+            video.close()
+        self._videos = {}
 
         ep_stats: dict[str, dict[str, list]] = {}
         for key, values in columns.items():
@@ -259,24 +295,16 @@ class DatasetWriter:
             ep_stats[video_key(cam)] = rs.as_dict((3, 1, 1))
             self._stats.setdefault(video_key(cam), RunningStats()).merge(rs)
 
-        data_chunk, data_file = chunk_file(self._data_file_n, self.config.chunks_size)
         ep_chunk, ep_file = chunk_file(self._episodes_file_n, self.config.chunks_size)
         row: dict[str, Any] = {
             "episode_index": episode_index,
             "tasks": [ep.task],
             "length": length,
-            "data/chunk_index": data_chunk,
-            "data/file_index": data_file,
             "dataset_from_index": first_index,
             "dataset_to_index": first_index + length,
         }
-        video_chunk, video_file = chunk_file(self._video_file_n, self.config.chunks_size)
-        for cam, video in self._videos.items():
-            key = video_key(cam)
-            row[f"videos/{key}/chunk_index"] = video_chunk
-            row[f"videos/{key}/file_index"] = video_file
-            row[f"videos/{key}/from_timestamp"] = ep.video_from[cam] / self.config.fps
-            row[f"videos/{key}/to_timestamp"] = video.frames / self.config.fps
+        pack.point_data(row, self._data_file_n + segment, self.config)
+        pack.point_videos(row, self._video_file_n + segment, 0, self.config)
         row["meta/episodes/chunk_index"] = ep_chunk
         row["meta/episodes/file_index"] = ep_file
         for key, st in ep_stats.items():
@@ -285,74 +313,34 @@ class DatasetWriter:
         row.update(meta)
         self._episodes.append(row)
         self._ep = None
-        self._rotate_if_full()
+        self._write_meta()
+        recording.unmark(self.root)
         return episode_index
 
     def discard_episode(self) -> None:
-        """Drop the episode in progress. Its frames are already encoded, so the video files are closed: the frames
-        stay at the tail of a file no later episode points into (or the file is deleted if no episode uses it)."""
+        """Drop the episode in progress and delete its video files."""
         self._require_episode()
         self._ep = None
-        self._close_videos()
+        for video in self._videos.values():
+            video.close()
+            remove_file(video.path, self.root)
+        self._videos = {}
+        recording.unmark(self.root)
 
     def _require_episode(self) -> _EpisodeBuffer:
         if self._ep is None:
             raise RuntimeError("no episode in progress; call begin_episode() first")
         return self._ep
 
-    # --- files -----------------------------------------------------------------------------------------------
-
-    def _open_files(self) -> None:
-        if self._data_writer is None:
-            chunk, file = chunk_file(self._data_file_n, self.config.chunks_size)
-            self._data_path = self.root / DATA_PATH.format(chunk_index=chunk, file_index=file)
-            self._data_path.parent.mkdir(parents=True, exist_ok=True)
-            self._data_writer = pq.ParquetWriter(self._data_path, self._schema)
-        if not self._videos:
-            chunk, file = chunk_file(self._video_file_n, self.config.chunks_size)
-            for cam in self.config.cameras:
-                path = self.root / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=chunk, file_index=file)
-                self._videos[cam] = Mp4Writer(path, self.config.fps, self.config.image_size, self.config.image_size,
-                                              codec=self.config.codec, crf=self.config.crf, gop=self.config.gop)
-
-    def _rotate_if_full(self) -> None:
-        if self._data_path is not None and self._data_path.stat().st_size / 2**20 >= self.config.data_files_size_in_mb:
-            self._close_data()
-        if any(v.size_mb() >= self.config.video_files_size_in_mb for v in self._videos.values()):
-            self._close_videos()
-
-    def _close_data(self) -> None:
-        if self._data_writer is not None:
-            self._data_writer.close()
-            self._data_writer = None
-            if self._data_episodes:
-                self._data_file_n += 1
-            else:  # nothing points into an empty file
-                remove_file(self._data_path, self.root)
-            self._data_episodes = 0
-
-    def _close_videos(self) -> None:
-        if self._videos:
-            for v in self._videos.values():
-                v.close()
-                if not self._video_episodes:
-                    remove_file(v.path, self.root)
-            self._videos = {}
-            if self._video_episodes:
-                self._video_file_n += 1
-            self._video_episodes = 0
-
     def close(self) -> None:
-        """Finalize the open files and write ``meta/``. An episode still in progress is discarded."""
+        """Discard an episode still in progress and pack this writer's episodes into shared files."""
         if self._closed:
             return
+        if self._ep is not None:
+            self.discard_episode()
         self._closed = True
-        self._ep = None
-        self._close_data()
-        self._close_videos()
-        if not self._episodes:
-            return
-        self._write_meta()
+        if self._episodes:
+            pack.pack(self.root, self._episodes, self._data_file_n, self._video_file_n, self.config, self._write_meta)
 
     def _write_meta(self) -> None:
         meta_dir = self.root / "meta"
@@ -361,14 +349,14 @@ class DatasetWriter:
         path = self.root / EPISODES_PATH.format(chunk_index=chunk, file_index=file)
         path.parent.mkdir(parents=True, exist_ok=True)
         keys = list(dict.fromkeys(k for row in self._episodes for k in row))  # union, first-seen order
-        pq.write_table(pa.table({k: [row.get(k) for row in self._episodes] for k in keys}), path)
+        write_table_atomic(pa.table({k: [row.get(k) for row in self._episodes] for k in keys}), path)
 
         tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
         tasks_table = pa.table({"task_index": pa.array([i for _, i in tasks], type=pa.int64()),
                                 "task": pa.array([t for t, _ in tasks], type=pa.string())})
         # pandas metadata makes "task" the DataFrame index on read, as LeRobot's load_tasks expects
         tasks_df = tasks_table.to_pandas().set_index("task")
-        pq.write_table(pa.Table.from_pandas(tasks_df), self.root / TASKS_PATH)
+        write_table_atomic(pa.Table.from_pandas(tasks_df), self.root / TASKS_PATH)
 
         features = feature_spec(self.config)
         stats = {}
