@@ -21,7 +21,11 @@ readers pick a source with ``reader.Episode.subtask``.
 Video frames are streamed to one encoder per camera as they arrive, so memory stays flat over a long collection;
 only an episode's low-dimensional rows are held until the episode ends.
 
+Every episode is committed as it ends, so a recording killed at any moment keeps every finished episode; the one
+it was recording is dropped and reported.
+
 Modules: ``columns`` (paths, column names, features, the recording config), ``stats`` (running statistics),
 ``writer`` (``DatasetWriter``), ``reader`` (``LeRobotDataset``, ``DatasetUnion``), ``writeback`` (label columns
-added after recording).
+added after recording), ``pack`` (an episode's own files packed into shared ones), ``recording`` (the mark of an
+episode being recorded, and what a killed recording leaves).
 """
