@@ -238,7 +238,7 @@ class Orchestrator:
             return
         try:
             self._store.save(status)
-        except sqlite3.Error as e:  # the task runs on; only its row after a crash is older
+        except (sqlite3.Error, TypeError, ValueError) as e:  # the task runs on; only its row after a crash is older
             log.error("cannot save task %s to %s: %s", status.id, self._store.path, e)
 
     def _recorder(self, run_dir: Path) -> RunRecorder:
@@ -271,6 +271,8 @@ class Orchestrator:
             return refusal
         old = self._links.get(link.id)
         if old is not None:
+            log.warning("robot %s: its stream from %s was silent for %.1f s; the new one from %s replaces it", link.id,
+                        old.peer, old.silent_for(), link.peer)
             old.close()
             self._epochs[link.id] = max(self._epochs.get(link.id, 0), old.epoch)
         link.epoch = max(link.epoch, self._epochs.get(link.id, 0))

@@ -174,11 +174,12 @@ class AgentLinkClient:
     def _run(self) -> None:
         backoff = self.config.backoff_initial_s
         while not self._stop.is_set():
+            refusals = self.refusals
             if self._serve_one_stream():
                 backoff = self.config.backoff_initial_s
             if self._stop.is_set():
                 break
-            refused = self.refusal is not None
+            refused = self.refusals > refusals
             delay = backoff * (0.75 + 0.5 * random.random())  # jitter so many robots do not redial in lockstep
             if refused:
                 log.warning("the orchestrator at %s refused this agent: %s; redialing in %.1f s", self.config.target,

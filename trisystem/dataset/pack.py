@@ -75,6 +75,8 @@ def concat_mp4(sources: Sequence[Path], dest: Path, fps: int) -> None:
     with av.open(str(sources[0])) as first:
         template = first.streams.video[0]
         extradata, time_base = bytes(template.codec_context.extradata or b""), template.time_base
+        assert time_base is not None
+        per_frame = 1 / (Fraction(fps) * time_base)  # pts units
         with av.open(str(dest), mode="w") as out:
             stream = out.add_stream_from_template(template)
             offset = 0
@@ -92,8 +94,7 @@ def concat_mp4(sources: Sequence[Path], dest: Path, fps: int) -> None:
                         packet.stream = stream
                         out.mux(packet)
                         frames += 1
-                    assert time_base is not None
-                    offset += int(frames / (Fraction(fps) * time_base))
+                    offset += int(frames * per_frame)
 
 
 def pack(root: Path, rows: list[Row], first_data: int, first_video: int, config: DatasetConfig,

@@ -83,7 +83,8 @@ class DatasetWriter:
         self._closed = False
         marked = recording.current(self.root)
         if marked is not None and marked.live:
-            raise RuntimeError(f"{self.root} is being recorded by another writer (pid {marked.pid} on {marked.host})")
+            raise RuntimeError(f"{self.root} is being recorded by another writer (pid {marked.pid} on {marked.host}); "
+                               f"if none runs there, delete {recording.MARK_PATH}")
         existing = (self.root / INFO_PATH).exists()
         if existing and not append:
             raise FileExistsError(f"{self.root} already holds a dataset; pass append=True to add episodes")
