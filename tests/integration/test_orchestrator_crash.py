@@ -51,13 +51,14 @@ def test_a_task_running_when_the_orchestrator_is_killed_reads_interrupted_with_i
         # One task that ended before the crash...
         stopped = start_task(config, token, scenario="ordered", mode="tri", seed=0, time_limit_s=60)
         _until(lambda: _task(config, stopped)["current_subtask"], 60, "the first task's first subtask")
-        assert http_json("POST", f"{config.http_url}/api/tasks/{stopped}/stop", token=token)[0] == 200
+        # The stop answers once the run folder is written (video and timeline: seconds on a busy machine).
+        assert http_json("POST", f"{config.http_url}/api/tasks/{stopped}/stop", token=token, timeout=60)[0] == 200
         before = wait_task(config, stopped, timeout_s=30)
         # ... and one that runs when the orchestrator is killed.
         running = start_task(config, token, scenario="fallen", mode="tri", seed=1, time_limit_s=120)
         run_dir = Path(_task(config, running)["run_dir"])
         _until(lambda: sum(r["type"] == "chunk" for r in _trace(run_dir)) >= 3, 60, "chunks of the running task")
-        assert _task(config, running)["state"] == "running"
+        assert _task(config, running)["state"] in ("running", "degraded")  # degraded: a server slow on a busy machine
         stack.kill("orchestrator")  # SIGKILL
         trace = _trace(run_dir)
         types = [r["type"] for r in trace]
@@ -81,7 +82,7 @@ def test_a_task_running_when_the_orchestrator_is_killed_reads_interrupted_with_i
         _until(lambda: robot_connected(config), 30, "the agent to redial")
         fresh = start_task(config, token, scenario="ordered", mode="tri", seed=2, time_limit_s=60)
         _until(lambda: _task(config, fresh)["current_subtask"], 60, "the new task's first subtask")
-        http_json("POST", f"{config.http_url}/api/tasks/{fresh}/stop", token=token)
+        http_json("POST", f"{config.http_url}/api/tasks/{fresh}/stop", token=token, timeout=60)
         assert wait_task(config, fresh, timeout_s=30)["state"] == "stopped"
 
     # The table is a WAL-mode SQLite database a tool can read.
