@@ -1,5 +1,8 @@
 """``trisystem orchestrator``: the AgentLink gRPC server and the HTTP server (panel, REST, /metrics) in one loop.
 
+``--tls-*`` secure the agent link and the calls to the model servers (``trisystem.tls``); ``--https-cert`` /
+``--https-key`` serve the panel over HTTPS, with the bearer token as over HTTP.
+
 SIGTERM or SIGINT stops it gracefully: running tasks end as ``stopped`` (the robots hold), then the servers close.
 """
 
@@ -9,7 +12,9 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import signal
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
@@ -20,17 +25,24 @@ from orchestrator.http import create_app
 from orchestrator.scheduler import SchedulerConfig
 from orchestrator.service import Orchestrator, OrchestratorConfig
 from orchestrator.session import SessionConfig
-from trisystem import defaults
+from trisystem import defaults, tls
 from trisystem.progress import N_STAG, TAU_SUCC
 
 log = logging.getLogger("trisystem.orchestrator")
+HTTPS_ENV = {"cert": "TRISYSTEM_HTTPS_CERT", "key": "TRISYSTEM_HTTPS_KEY"}
 
 
 def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Arguments of ``trisystem orchestrator``."""
     parser.add_argument("--host", default="127.0.0.1", help="address both servers bind (default loopback)")
+    parser.add_argument("--http-host", default=None,
+                        help="address the HTTP server binds instead of --host (e.g. the panel on loopback only)")
     parser.add_argument("--link-port", type=int, default=defaults.LINK_PORT, help="AgentLink gRPC port")
     parser.add_argument("--http-port", type=int, default=defaults.HTTP_PORT, help="panel, REST API and /metrics")
+    parser.add_argument("--https-cert", type=Path, default=_env_path(HTTPS_ENV["cert"]),
+                        help=f"serve the panel over HTTPS with this certificate (PEM; ${HTTPS_ENV['cert']})")
+    parser.add_argument("--https-key", type=Path, default=_env_path(HTTPS_ENV["key"]),
+                        help=f"the HTTPS certificate's private key (${HTTPS_ENV['key']})")
     parser.add_argument("--brain", default=defaults.address(defaults.BRAIN_PORT), help="Brain server address")
     parser.add_argument("--cerebellum", default=defaults.address(defaults.CEREBELLUM_PORT),
                         help="Cerebellum server address")
@@ -60,7 +72,33 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--no-report", action="store_true",
                         help="write only trace.jsonl and summary.json (no head video, no timeline PNG)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    tls.add_arguments(parser, server=True)
     parser.set_defaults(func=_main)
+
+
+@dataclass(frozen=True)
+class HTTPSConfig:
+    """The panel's HTTPS certificate and key (uvicorn's ``ssl_certfile`` / ``ssl_keyfile``)."""
+
+    cert: Path
+    key: Path
+
+
+def https_from_args(args: argparse.Namespace) -> HTTPSConfig | None:
+    """``--https-cert`` / ``--https-key``, both or neither, as files that exist; ``ValueError``."""
+    if args.https_cert is None and args.https_key is None:
+        return None
+    if args.https_cert is None or args.https_key is None:
+        raise ValueError("--https-cert and --https-key go together")
+    for flag, path in (("--https-cert", args.https_cert), ("--https-key", args.https_key)):
+        if not path.is_file():
+            raise ValueError(f"{flag} {path}: not found")
+    return HTTPSConfig(args.https_cert, args.https_key)
+
+
+def _env_path(name: str) -> Path | None:
+    value = os.environ.get(name, "")
+    return Path(value) if value else None
 
 
 def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
@@ -82,17 +120,22 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon),
         reports=not args.no_report,
+        tls=tls.from_args(args, server=True),
     )
 
 
 async def serve(config: OrchestratorConfig, host: str, link_port: int, http_port: int,
-                log_level: str = "info") -> None:
-    """Run both servers until SIGTERM / SIGINT, then stop gracefully."""
+                log_level: str = "info", *, http_host: str | None = None, https: HTTPSConfig | None = None) -> None:
+    """Run both servers until SIGTERM / SIGINT, then stop gracefully. The HTTP server binds ``http_host`` (default
+    ``host``), over HTTPS with ``https``."""
     orch = Orchestrator(config)
     bound = await orch.start(host, link_port)
+    http_host = http_host or host
     # A bounded graceful shutdown: an open server-sent-events stream would otherwise hold SIGTERM until its task ends.
-    server = uvicorn.Server(uvicorn.Config(create_app(orch), host=host, port=http_port, log_level=log_level,
-                                           lifespan="off", timeout_graceful_shutdown=1))
+    server = uvicorn.Server(uvicorn.Config(create_app(orch), host=http_host, port=http_port, log_level=log_level,
+                                           lifespan="off", timeout_graceful_shutdown=1,
+                                           ssl_certfile=https.cert if https else None,
+                                           ssl_keyfile=https.key if https else None))
     loop = asyncio.get_running_loop()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -101,7 +144,9 @@ async def serve(config: OrchestratorConfig, host: str, link_port: int, http_port
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
-    log.info("orchestrator: AgentLink on %s:%d, HTTP on %s:%d", host, bound, host, http_port)
+    link_security = "plaintext" if config.tls is None else ("mutual TLS" if config.tls.mutual else "TLS")
+    log.info("orchestrator: AgentLink on %s:%d (%s), %s on %s:%d", host, bound, link_security,
+             "HTTPS" if https else "HTTP", http_host, http_port)
     try:
         await server.serve()
     finally:
@@ -112,8 +157,10 @@ def _main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         config = config_from_args(args)
+        https = https_from_args(args)
     except (ValueError, OSError) as e:
         log.error("bad configuration: %s", e)
         return 2
-    asyncio.run(serve(config, args.host, args.link_port, args.http_port, args.log_level))
+    asyncio.run(serve(config, args.host, args.link_port, args.http_port, args.log_level, http_host=args.http_host,
+                      https=https))
     return 0

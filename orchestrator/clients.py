@@ -17,6 +17,7 @@ import grpc.aio
 
 from orchestrator.metrics import RPC_SECONDS
 from trisystem import defaults
+from trisystem.tls import TLSConfig
 from trisystem.v1 import (
     brain_pb2,
     brain_pb2_grpc,
@@ -91,12 +92,13 @@ class ModelCallError(Exception):
 
 
 class ModelClients:
-    """One channel per model server, shared by every robot session."""
+    """One channel per model server, shared by every robot session; TLS when ``tls`` is given."""
 
-    def __init__(self, endpoints: Endpoints | None = None, deadlines: Deadlines | None = None) -> None:
+    def __init__(self, endpoints: Endpoints | None = None, deadlines: Deadlines | None = None,
+                 tls: TLSConfig | None = None) -> None:
         self.endpoints = endpoints or Endpoints()
         self.deadlines = deadlines or Deadlines()
-        self._channels = {name: grpc.aio.insecure_channel(getattr(self.endpoints, name), options=CHANNEL_OPTIONS)
+        self._channels = {name: _channel(getattr(self.endpoints, name), tls)
                           for name in ("brain", "cerebellum", "critic")}
         self._brain = brain_pb2_grpc.BrainStub(self._channels["brain"])
         self._cerebellum = cerebellum_pb2_grpc.CerebellumStub(self._channels["cerebellum"])
@@ -138,3 +140,9 @@ class ModelClients:
         """Close the channels."""
         for channel in self._channels.values():
             await channel.close()
+
+
+def _channel(target: str, tls: TLSConfig | None) -> grpc.aio.Channel:
+    if tls is None:
+        return grpc.aio.insecure_channel(target, options=CHANNEL_OPTIONS)
+    return grpc.aio.secure_channel(target, tls.channel_credentials(), options=CHANNEL_OPTIONS)

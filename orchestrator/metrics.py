@@ -1,7 +1,8 @@
 """The orchestrator's Prometheus metrics (``docs/architecture.md``, "Metrics"): one registry, names and base
 units as documented.
 
-Every series carries a ``robot`` label (one orchestrator may drive several robots). ``/metrics`` of the orchestrator's
+Every series carries a ``robot`` label (one orchestrator may drive several robots), except
+``trisystem_tls_refused_total{link,reason}``: a refused peer is no robot yet. ``/metrics`` of the orchestrator's
 HTTP server exposes ``REGISTRY`` (see ``orchestrator.http``).
 """
 
@@ -41,6 +42,8 @@ CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped 
                            ["robot", "reason"], registry=REGISTRY)
 CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",
                            ["robot"], registry=REGISTRY)
+TLS_REFUSED = Counter("trisystem_tls_refused", "Peers refused on a secured link, by why (link: agent)",
+                      ["link", "reason"], registry=REGISTRY)
 CRITIC_VALUE = Gauge("trisystem_critic_value", "Latest Critic progress value V_t in [-1, 0]", ["robot"],
                      registry=REGISTRY)
 ACTIONS_BUFFERED = Gauge("trisystem_actions_buffered", "Actions the agent reported still buffered", ["robot"],

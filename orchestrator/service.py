@@ -32,9 +32,12 @@ from orchestrator.scheduler import Scheduler, SchedulerConfig
 from orchestrator.session import HEAD_CAMERA, Session, SessionConfig
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from trisystem import codec, defaults, vocabulary
+from trisystem.tls import ROBOT_URI_PREFIX, TLSConfig
+from trisystem.tls_gate import TLSGate, log_refusal
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 JPEG_QUALITY = 85
+LINK = "agent"  # the agent link's name in logs and in trisystem_tls_refused_total{link}
 
 
 def trisystem_home() -> Path:
@@ -55,6 +58,9 @@ class OrchestratorConfig:
     task: str = "arrange_tableware"  # the vocabulary of memory strings and subtasks
     tasks_kept: int = 500  # finished tasks kept in memory for the API (their run dirs stay on disk)
     reports: bool = True  # head-camera video and timeline PNG per run (orchestrator.report), where available
+    # None: plaintext (loopback only). Else TLS on the agent link (a TLSGate) and towards the model servers, with
+    # this process's certificate; with ``mutual``, a robot's certificate must name the robot id it announces.
+    tls: TLSConfig | None = None
 
 
 class Orchestrator:
@@ -72,19 +78,27 @@ class Orchestrator:
         self._jpeg_cache: dict[str, tuple[int, bytes]] = {}
         self._clients: ModelClients | None = None
         self._server: grpc.aio.Server | None = None
+        self._gate: TLSGate | None = None
         self.link_port: int | None = None
 
     # ----------------------------------------------------------------------------------------------- process
     async def start(self, host: str = "127.0.0.1", port: int = defaults.LINK_PORT) -> int:
         """Open the model-server channels and serve AgentLink on ``host:port`` (0 picks a port); the bound port."""
-        self._clients = ModelClients(self.config.endpoints, self.config.deadlines)
+        tls = self.config.tls
+        self._clients = ModelClients(self.config.endpoints, self.config.deadlines, tls)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                                                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
         agent_pb2_grpc.add_AgentLinkServicer_to_server(AgentLinkService(self), self._server)
-        bound = self._server.add_insecure_port(f"{host}:{port}")
-        if bound == 0:
-            raise OSError(f"cannot listen on {host}:{port}")
-        await self._server.start()
+        if tls is None:
+            bound = self._server.add_insecure_port(f"{host}:{port}")
+            if bound == 0:
+                raise OSError(f"cannot listen on {host}:{port}")
+            await self._server.start()
+        else:
+            self._gate = TLSGate(tls, LINK, _count_refusal)
+            self._server.add_insecure_port(self._gate.inner)
+            await self._server.start()
+            bound = await self._gate.start(host, port)
         self.link_port = bound
         return bound
 
@@ -99,6 +113,8 @@ class Orchestrator:
             link.close()
         if self._server is not None:
             await self._server.stop(grace)
+        if self._gate is not None:
+            await self._gate.stop()
         if self._clients is not None:
             await self._clients.close()
         self.hub.close()
@@ -221,6 +237,26 @@ class Orchestrator:
             del self._sessions[tid]
             del self._runners[tid]
 
+    def admit(self, robot_id: str, grpc_peer: str) -> tuple[str, str]:
+        """Whether the agent behind ``grpc_peer`` may connect as ``robot_id``: its address, and "" or why not.
+
+        Under mutual TLS its certificate must name that robot; a refusal is logged and counted."""
+        tls = self.config.tls
+        if self._gate is None or tls is None:
+            return grpc_peer, ""
+        peer = self._gate.peer(grpc_peer)
+        if peer is None:  # the private gRPC socket reached without the gate: only this process's user can
+            return _refuse(grpc_peer, "no_tls", "the connection did not come through the TLS gate")
+        if not tls.mutual:
+            return peer.address, ""
+        if peer.robot_id is None:
+            return _refuse(peer.address, "no_robot_identity", f"its certificate names no robot (robot certificates "
+                           f"carry {ROBOT_URI_PREFIX}<id>: `trisystem certs issue robot {robot_id}`)")
+        if peer.robot_id != robot_id:
+            return _refuse(peer.address, "robot_id_mismatch",
+                           f"it announced robot {robot_id!r} but its certificate is robot {peer.robot_id!r}")
+        return peer.address, ""
+
     def register(self, link: RobotLink) -> None:
         """An agent said hello. A robot that reconnects replaces its old stream."""
         old = self._links.get(link.id)
@@ -257,7 +293,10 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
         problem = _hello_problem(first.hello)
         if problem:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad hello: {problem}")
-        link = RobotLink(first.hello, peer=context.peer())
+        peer, refusal = self.orch.admit(first.hello.robot_id, context.peer())
+        if refusal:
+            await context.abort(grpc.StatusCode.PERMISSION_DENIED, f"refused: {refusal}")
+        link = RobotLink(first.hello, peer=peer)
         self.orch.register(link)
         reader = asyncio.create_task(self._read(request_iterator, link))
         try:
@@ -283,6 +322,16 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             pass
         finally:
             link.close()
+
+
+def _count_refusal(reason: str) -> None:
+    metrics.TLS_REFUSED.labels(link=LINK, reason=reason).inc()
+
+
+def _refuse(address: str, reason: str, detail: str) -> tuple[str, str]:
+    log_refusal(LINK, address, reason, detail)
+    _count_refusal(reason)
+    return address, detail
 
 
 def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:

@@ -10,12 +10,13 @@ import argparse
 import importlib
 import logging
 import signal
+import sys
 from pathlib import Path
 
 from robot_agent.agent import Agent, AgentConfig
 from robot_agent.link import LinkConfig
 from robot_agent.robot import Robot
-from trisystem import defaults
+from trisystem import defaults, tls
 
 # robot kind -> "module:factory", the factory taking no arguments; imported only when chosen
 ROBOTS: dict[str, str] = {"twin": "robot_agent.twin.robot:TwinRobot"}
@@ -40,15 +41,21 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="send JPEG frames of this quality instead of raw (for links between hosts)")
     parser.add_argument("--log", type=Path, default=None, help="write every executed tick as JSON lines here")
     parser.add_argument("-v", "--verbose", action="store_true")
+    tls.add_arguments(parser, server=False)
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s agent %(levelname)s %(message)s")
+    try:
+        link = LinkConfig(target=args.orchestrator, tls=tls.from_args(args, server=False))
+    except ValueError as e:
+        print(f"trisystem agent: {e}", file=sys.stderr)
+        return 2
     robot = make_robot(args.robot)
-    config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=LinkConfig(target=args.orchestrator),
-                         capture_hz=args.capture_hz, jpeg_quality=args.jpeg_quality, log_path=args.log)
+    config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=link, capture_hz=args.capture_hz,
+                         jpeg_quality=args.jpeg_quality, log_path=args.log)
     agent = Agent(robot, config)
 
     def _shutdown(signum: int, frame: object) -> None:
@@ -57,7 +64,8 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _shutdown)
     signal.signal(signal.SIGINT, _shutdown)
     agent.start()
-    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator}", flush=True)
+    security = "plaintext" if link.tls is None else "TLS"
+    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator} ({security})", flush=True)
     try:
         agent.wait()
     finally:

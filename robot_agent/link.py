@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import grpc
 
 from trisystem import defaults
+from trisystem.tls import TLSConfig
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -36,6 +37,7 @@ class LinkConfig:
     connect_timeout_s: float = 2.0
     keepalive_s: float = 20.0  # HTTP/2 pings detect a silently dead peer between hosts
     max_reports: int = 256  # queued reports beyond this drop the oldest (only while the stream is slow)
+    tls: TLSConfig | None = None  # None: plaintext (loopback only); else TLS, with the robot's certificate if given
 
 
 class AgentLinkClient:
@@ -139,7 +141,7 @@ class AgentLinkClient:
 
     def _channel(self) -> grpc.Channel:
         ka = int(self.config.keepalive_s * 1000)
-        return grpc.insecure_channel(self.config.target, options=[
+        options = [
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.keepalive_time_ms", ka),
@@ -147,7 +149,10 @@ class AgentLinkClient:
             # Reconnect timing is ours (backoff below); keep the channel from adding its own long waits.
             ("grpc.initial_reconnect_backoff_ms", 100),
             ("grpc.max_reconnect_backoff_ms", 1000),
-        ])
+        ]
+        if self.config.tls is None:
+            return grpc.insecure_channel(self.config.target, options=options)
+        return grpc.secure_channel(self.config.target, self.config.tls.channel_credentials(), options=options)
 
     def _run(self) -> None:
         backoff = self.config.backoff_initial_s

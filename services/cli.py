@@ -13,6 +13,7 @@ import os
 import sys
 
 from services.common.server import SERVICES, ServerConfig, run, service_definition
+from trisystem import tls
 from trisystem.views import CAMERAS
 
 
@@ -47,6 +48,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
         p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                        help="backend option, repeatable (e.g. arm_explicit=true, checkpoint=DIR)")
         p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+        tls.add_arguments(p, server=True)
         p.set_defaults(func=_serve)
     p = sub.add_parser("openpi-compat", help="serve a flow checkpoint over openpi's websocket protocol",
                        description="Serve a flow checkpoint to openpi clients until SIGTERM or SIGINT.")
@@ -66,7 +68,8 @@ def _serve(args: argparse.Namespace) -> int:
         if not cameras:
             raise ValueError("--robot-cameras names no camera")
         config = ServerConfig(host=args.host, port=args.port, metrics_port=args.metrics_port,
-                              metrics=not args.no_metrics, robot_cameras=cameras)
+                              metrics=not args.no_metrics, robot_cameras=cameras,
+                              tls=tls.from_args(args, server=True))
         code = run(args.service, args.backend, options, config)
     except (ValueError, OSError) as e:
         print(f"trisystem serve {args.service}: {e}", file=sys.stderr)

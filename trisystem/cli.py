@@ -25,6 +25,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "annotate": ("annotation.cli", "automated subtask annotation: train retrieval, annotate, evaluate"),
     "eval": ("trisystem.evaluation.cli", "closed-loop evaluation through the stack, scored from the twin"),
     "bench": ("trisystem.bench", "run the benchmarks and write their figures"),
+    "certs": ("trisystem.certs", "a certificate authority and the certificates of the TLS links"),
 }
 
 

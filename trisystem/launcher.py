@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from trisystem import defaults
+from trisystem.tls import CA_FILE, TLSConfig
 
 REPO = Path(__file__).resolve().parent.parent
 LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
@@ -69,6 +70,20 @@ class StackConfig:
     with_agent: bool = True  # False: the caller runs the agent itself (tests and the jitter benchmark do)
     orchestrator_args: tuple[str, ...] = ()  # extra ``trisystem orchestrator`` options (e.g. a shorter time limit)
     log_dir: Path | None = None  # default <home>/runs/stack
+    # A ``trisystem certs`` directory: mutual TLS on every gRPC link, each process with the certificate of its name
+    # (brain, cerebellum, critic, orchestrator, the robot id). None: plaintext, for loopback only.
+    tls_dir: Path | None = None
+
+    def tls(self, name: str) -> TLSConfig | None:
+        """The TLS configuration of child ``name`` (or of the robot id), or None without ``tls_dir``."""
+        if self.tls_dir is None:
+            return None
+        return TLSConfig.in_directory(self.tls_dir, name, mutual=True)
+
+    def tls_flags(self, name: str) -> list[str]:
+        """The ``--tls-*`` flags of child ``name``; none without ``tls_dir``."""
+        config = self.tls(name)
+        return [] if config is None else config.flags()
 
     def critic(self) -> tuple[str, list[str]]:
         """The Critic backend and its options: ``florence2`` on ``models/critic/tiny`` when present."""
@@ -112,12 +127,14 @@ class Child:
         return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
 
 
-def grpc_serving(address: str, timeout: float = 1.0) -> bool:
-    """Whether the gRPC server at ``address`` reports SERVING on its overall health."""
+def grpc_serving(address: str, timeout: float = 1.0, tls: TLSConfig | None = None) -> bool:
+    """Whether the gRPC server at ``address`` reports SERVING on its overall health (over TLS with ``tls``)."""
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(address) as channel:
+    channel = (grpc.insecure_channel(address) if tls is None
+               else grpc.secure_channel(address, tls.channel_credentials()))
+    with channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""),
                                                               timeout=timeout)
@@ -201,14 +218,16 @@ class Stack:
         critic, critic_options = c.critic()
         cerebellum, cerebellum_options = c.cerebellum()
 
+        probe = c.tls("orchestrator")  # the health probes present the orchestrator's certificate
+
         def server(name: str, backend: str, port: int, extra: list[str]) -> Child:
             address = f"{c.host}:{port}"
             return Child(name, [*cli, "serve", name, "--backend", backend, "--host", c.host, "--port", str(port),
-                                "--metrics-port", str(port + defaults.METRICS_OFFSET), *extra],
-                         lambda: grpc_serving(address), f"gRPC health SERVING on {address}")
+                                "--metrics-port", str(port + defaults.METRICS_OFFSET), *c.tls_flags(name), *extra],
+                         lambda: grpc_serving(address, tls=probe), f"gRPC health SERVING on {address}")
 
         agent = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
-                 "--robot-id", c.robot_id]
+                 "--robot-id", c.robot_id, *c.tls_flags(c.robot_id)]
         if c.agent_log is not None:
             agent += ["--log", str(c.agent_log)]
         children = [
@@ -218,7 +237,8 @@ class Stack:
             Child("orchestrator", [*cli, "orchestrator", "--host", c.host, "--http-port", str(c.http_port),
                                    "--link-port", str(c.link_port), "--brain", f"{c.host}:{c.brain_port}",
                                    "--cerebellum", f"{c.host}:{c.cerebellum_port}",
-                                   "--critic", f"{c.host}:{c.critic_port}", *c.orchestrator_args],
+                                   "--critic", f"{c.host}:{c.critic_port}", *c.tls_flags("orchestrator"),
+                                   *c.orchestrator_args],
                   lambda: orchestrator_up(c), f"GET {c.http_url}/api/health = 200"),
         ]
         if c.with_agent:
@@ -247,12 +267,31 @@ class Stack:
         taken = [p for p in self.ports() if not port_free(self.config.host, p)]
         if taken:
             raise StackError(f"ports already in use on {self.config.host}: {taken} (another stack running?)")
+        self._check_certificates()
         for ch in self.children:
             self._spawn(ch)
 
+    def _check_certificates(self) -> None:
+        """With ``tls_dir``, every child's certificate must be there; ``StackError`` naming the commands that make
+        the missing ones."""
+        c = self.config
+        if c.tls_dir is None:
+            return
+        kinds = {"brain": "server", "cerebellum": "server", "critic": "server", "orchestrator": "server",
+                 c.robot_id: "robot"}
+        missing = [] if (c.tls_dir / CA_FILE).is_file() else [f"trisystem certs init --dir {c.tls_dir}"]
+        for name, kind in kinds.items():
+            config = TLSConfig.in_directory(c.tls_dir, name)
+            if not all(path is not None and path.is_file() for path in (config.cert, config.key)):
+                missing.append(f"trisystem certs issue {kind} {name} --dir {c.tls_dir}")
+        if missing:
+            raise StackError(f"certificates missing in {c.tls_dir}; make them with:\n  " + "\n  ".join(missing))
+
     def _spawn(self, ch: Child) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, **{TOKEN_ENV: self.token, HOME_ENV: str(self.config.home)})
+        # The children's TLS comes from the flags above alone: TLS settings in this shell must not leak into them.
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("TRISYSTEM_TLS_", "TRISYSTEM_HTTPS_"))}
+        env.update({TOKEN_ENV: self.token, HOME_ENV: str(self.config.home)})
         env.setdefault("MUJOCO_GL", "egl")
         env.setdefault("PYOPENGL_PLATFORM", "egl")
         ch.log = self.log_dir / f"{ch.name}.log"

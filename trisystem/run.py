@@ -155,6 +155,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="(metrics on port + 1000, as for the others)")
     parser.add_argument("--cerebellum-port", type=int, default=defaults.CEREBELLUM_PORT)
     parser.add_argument("--critic-port", type=int, default=defaults.CRITIC_PORT)
+    parser.add_argument("--tls-dir", type=Path, default=None,
+                        help="mutual TLS on every gRPC link, with the certificates of this `trisystem certs` "
+                        "directory (default: plaintext, for loopback only)")
     if name == "up":
         parser.set_defaults(func=_up)
         return
@@ -171,7 +174,7 @@ def _config(args: argparse.Namespace) -> StackConfig:
                        cerebellum_port=args.cerebellum_port, critic_port=args.critic_port,
                        brain_backend=args.brain_backend,
                        cerebellum_backend=args.cerebellum_backend, critic_backend=args.critic_backend,
-                       robot_id=args.robot_id)
+                       robot_id=args.robot_id, tls_dir=args.tls_dir)
 
 
 def _say(line: str) -> None:
@@ -199,6 +202,8 @@ def _up(args: argparse.Namespace) -> int:
              f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
         for ch in stack.children:
             _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
+        links = "plaintext (loopback only)" if config.tls_dir is None else f"mutual TLS ({config.tls_dir})"
+        _say(f"gRPC links: {links}")
         _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
         reported: set[str] = set()
         while not stopping:

@@ -26,8 +26,9 @@ MODEL_SECONDS_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0
 
 class ServerMetrics:
     """``trisystem_model_seconds{service}``, ``trisystem_server_requests_total{service,method,code}``,
-    ``trisystem_server_ready{service}`` and ``trisystem_server_info{service,backend,checkpoint_sha256,
-    reads_privileged}`` (1 for the backend serving, once loaded), plus the process collectors."""
+    ``trisystem_server_ready{service}``, ``trisystem_server_info{service,backend,checkpoint_sha256,
+    reads_privileged}`` (1 for the backend serving, once loaded) and ``trisystem_tls_refused_total{link,reason}``
+    (peers the TLS gate refused; ``link`` is the service), plus the process collectors."""
 
     def __init__(self, service: str) -> None:
         self.service = service
@@ -45,6 +46,8 @@ class ServerMetrics:
                            ["service"], registry=self.registry).labels(service=service)
         self._info = Gauge("trisystem_server_info", "1 for the backend this server runs (labels from its model card)",
                            ["service", "backend", "checkpoint_sha256", "reads_privileged"], registry=self.registry)
+        self._tls_refused = Counter("trisystem_tls_refused", "Peers refused on a secured link, by why",
+                                    ["link", "reason"], registry=self.registry)
         self._http: WSGIServer | None = None
 
     def describe(self, backend: str, checkpoint_sha256: str, reads_privileged: bool) -> None:
@@ -55,6 +58,10 @@ class ServerMetrics:
     def count(self, method: str, code: str) -> None:
         """Count one finished request with its status code name ("OK", "INVALID_ARGUMENT", ...)."""
         self._requests.labels(service=self.service, method=method, code=code).inc()
+
+    def tls_refused(self, reason: str) -> None:
+        """Count one peer the TLS gate refused ("plaintext", "no_certificate", ...)."""
+        self._tls_refused.labels(link=self.service, reason=reason).inc()
 
     def start_http(self, host: str, port: int) -> int:
         """Serve ``/metrics`` on ``host:port`` (0 picks a free port) from a daemon thread; returns the port."""

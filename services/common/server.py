@@ -34,6 +34,8 @@ from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
 from trisystem import defaults, vocabulary
 from trisystem.observation import RobotObservation
+from trisystem.tls import TLSConfig
+from trisystem.tls_gate import TLSGate
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
@@ -65,6 +67,7 @@ class ServerConfig:
     max_message_bytes: int = MAX_MESSAGE_BYTES
     robot_cameras: tuple[str, ...] = CAMERAS  # frames from any other camera are malformed
     grace_seconds: float = 0.25  # in-flight RPCs get this long on stop; keeps SIGTERM -> exit well under 1 s
+    tls: TLSConfig | None = None  # None: plaintext (loopback only); else TLS through a TLSGate on the port
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,7 @@ class ModelServer:
         self._worker = WorkerThread(f"{service.name}-model")
         self._health = health.aio.HealthServicer()
         self._server: grpc.aio.Server | None = None
+        self._gate: TLSGate | None = None
         self._load_task: asyncio.Task[None] | None = None
 
     @property
@@ -190,12 +194,21 @@ class ModelServer:
         reflection.enable_server_reflection(
             (self.service.grpc_name, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
         address = host_port(cfg.host, cfg.port)
-        try:
-            self.port = server.add_insecure_port(address)
-        except RuntimeError as e:
-            raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
-        if self.port == 0:
-            raise OSError(f"{self.service.name}: cannot listen on {address}")
+        if cfg.tls is None:
+            try:
+                self.port = server.add_insecure_port(address)
+            except RuntimeError as e:
+                raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
+            if self.port == 0:
+                raise OSError(f"{self.service.name}: cannot listen on {address}")
+        else:
+            self._gate = TLSGate(cfg.tls, self.service.name, self.metrics.tls_refused)
+            server.add_insecure_port(self._gate.inner)
+            try:
+                self.port = await self._gate.start(cfg.host, cfg.port)
+            except OSError as e:
+                await self._gate.stop()
+                raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
         if cfg.metrics:
             wanted = cfg.metrics_port if cfg.metrics_port is not None else (
                 cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
@@ -252,6 +265,9 @@ class ModelServer:
         if self._server is not None:
             await self._server.stop(self.config.grace_seconds if grace is None else grace)
             self._server = None
+        if self._gate is not None:
+            await self._gate.stop()
+            self._gate = None
         if self._load_task is not None and not self._load_task.done():
             self._load_task.cancel()
         self._worker.shutdown(wait=False, cancel_futures=True)
@@ -345,7 +361,9 @@ async def serve(service: ServiceDefinition, backend: Backend, config: ServerConf
         loop.add_signal_handler(sig, on_signal, sig)
     metrics = (f", metrics on http://{host_port(config.host, server.metrics_port)}/metrics"
                if server.metrics_port else "")
-    log.info("%s (%s backend) listening on %s%s", service.name, server.backend_name, server.address, metrics)
+    security = "plaintext" if config.tls is None else ("mutual TLS" if config.tls.mutual else "TLS")
+    log.info("%s (%s backend) listening on %s (%s)%s", service.name, server.backend_name, server.address, security,
+             metrics)
     stopping = asyncio.create_task(stop.wait())
     loading = asyncio.create_task(server.wait_loaded())
     await asyncio.wait({stopping, loading}, return_when=asyncio.FIRST_COMPLETED)
