@@ -3,6 +3,10 @@
     python /app/docker/healthcheck.py grpc 127.0.0.1:8711      # grpc.health.v1: overall status SERVING
     python /app/docker/healthcheck.py http http://127.0.0.1:8700/api/health   # HTTP 200
 
+With ``TRISYSTEM_TLS_CA`` set (as the service's own TLS settings set it, see ``trisystem.tls``) a gRPC probe dials
+over TLS, presenting ``TRISYSTEM_TLS_CERT`` / ``TRISYSTEM_TLS_KEY`` (the service's own certificate, which is valid
+on loopback and as a client), and an https URL is verified against that CA.
+
 Kept apart from the project's modules on purpose: it imports only grpc (or the standard library), so a probe every
 few seconds stays cheap on a small machine.
 """
@@ -10,9 +14,17 @@ few seconds stays cheap on a small machine.
 from __future__ import annotations
 
 import argparse
+import os
+import ssl
 import sys
 import urllib.error
 import urllib.request
+from pathlib import Path
+
+
+def _env_file(name: str) -> bytes | None:
+    path = os.environ.get(name, "")
+    return Path(path).read_bytes() if path else None
 
 
 def grpc_serving(address: str, timeout_s: float) -> tuple[bool, str]:
@@ -20,7 +32,14 @@ def grpc_serving(address: str, timeout_s: float) -> tuple[bool, str]:
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(address) as channel:
+    ca = _env_file("TRISYSTEM_TLS_CA")
+    if ca is None:
+        channel = grpc.insecure_channel(address)
+    else:
+        credentials = grpc.ssl_channel_credentials(ca, _env_file("TRISYSTEM_TLS_KEY"),
+                                                   _env_file("TRISYSTEM_TLS_CERT"))
+        channel = grpc.secure_channel(address, credentials)
+    with channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""),
                                                               timeout=timeout_s)
@@ -32,8 +51,10 @@ def grpc_serving(address: str, timeout_s: float) -> tuple[bool, str]:
 
 def http_ok(url: str, timeout_s: float) -> tuple[bool, str]:
     """Whether ``url`` answers 200."""
+    ca = os.environ.get("TRISYSTEM_TLS_CA")
+    context = ssl.create_default_context(cafile=ca) if ca and url.startswith("https:") else None
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as reply:
+        with urllib.request.urlopen(url, timeout=timeout_s, context=context) as reply:
             return reply.status == 200, f"{url}: HTTP {reply.status}"
     except (urllib.error.URLError, OSError) as e:
         return False, f"{url}: {e}"

@@ -2,7 +2,8 @@
 
 MuJoCo must render headless before anything imports it. ``panel`` is the real five-process stack
 (``trisystem.launcher.Stack``: oracle Brain, scripted Cerebellum, oracle Critic, orchestrator, twin agent) on
-free loopback ports, shared by the control-panel, browser and observability tests.
+free loopback ports, shared by the control-panel, browser and observability tests. ``pki`` is a certificate
+authority with the certificates of the secured-link tests (``trisystem certs``).
 """
 
 from __future__ import annotations
@@ -15,9 +16,12 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import secrets  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from typing import Any  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, ClassVar  # noqa: E402
 
 import pytest  # noqa: E402
+
+from trisystem.tls import TLSConfig  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -59,4 +63,47 @@ def recorded(tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("twin_recording") / "ds"
     assert cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "3", "--max-steps", "40",
                      "--faults", "0.5", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+@dataclass(frozen=True)
+class PKI:
+    """A CA in ``dir`` with server certificates (orchestrator, brain, cerebellum, critic), robot certificates
+    (``ROBOTS``) and a client certificate (operator); ``foreign`` is another CA with a robot certificate twin-0."""
+
+    dir: Path
+    foreign: Path
+    ROBOTS: ClassVar[tuple[str, ...]] = ("twin-0", "twin-9", "itest-0")
+
+    def server(self, name: str, mutual: bool = True) -> TLSConfig:
+        """The ``TLSConfig`` of server ``name``."""
+        return TLSConfig.in_directory(self.dir, name, mutual=mutual)
+
+    def client(self, name: str) -> TLSConfig:
+        """The ``TLSConfig`` of a client presenting certificate ``name`` (a robot id, a server, "operator")."""
+        return TLSConfig.in_directory(self.dir, name)
+
+    def anonymous(self) -> TLSConfig:
+        """A TLS client with no certificate."""
+        return TLSConfig(ca=self.dir / "ca.pem")
+
+    def foreign_robot(self) -> TLSConfig:
+        """A TLS client presenting robot twin-0's certificate from the other CA."""
+        return TLSConfig(ca=self.dir / "ca.pem", cert=self.foreign / "twin-0.pem", key=self.foreign / "twin-0.key")
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> PKI:
+    from trisystem import certs
+
+    root = tmp_path_factory.mktemp("pki")
+    out = PKI(root / "ca", root / "foreign")
+    certs.init_ca(out.dir)
+    for name in ("orchestrator", "brain", "cerebellum", "critic"):
+        certs.issue(out.dir, "server", name)
+    for robot in PKI.ROBOTS:
+        certs.issue(out.dir, "robot", robot)
+    certs.issue(out.dir, "client", "operator")
+    certs.init_ca(out.foreign, name="another CA")
+    certs.issue(out.foreign, "robot", "twin-0")
     return out

@@ -74,15 +74,16 @@ class StackConfig:
     # (brain, cerebellum, critic, orchestrator, the robot id). None: plaintext, for loopback only.
     tls_dir: Path | None = None
 
-    def tls(self, name: str) -> TLSConfig | None:
-        """The TLS configuration of child ``name`` (or of the robot id), or None without ``tls_dir``."""
+    def tls(self, name: str, *, server: bool = True) -> TLSConfig | None:
+        """The TLS configuration of child ``name`` (a server requires client certificates), or of the robot id
+        (``server=False``); None without ``tls_dir``."""
         if self.tls_dir is None:
             return None
-        return TLSConfig.in_directory(self.tls_dir, name, mutual=True)
+        return TLSConfig.in_directory(self.tls_dir, name, mutual=server)
 
-    def tls_flags(self, name: str) -> list[str]:
+    def tls_flags(self, name: str, *, server: bool = True) -> list[str]:
         """The ``--tls-*`` flags of child ``name``; none without ``tls_dir``."""
-        config = self.tls(name)
+        config = self.tls(name, server=server)
         return [] if config is None else config.flags()
 
     def critic(self) -> tuple[str, list[str]]:
@@ -227,7 +228,7 @@ class Stack:
                          lambda: grpc_serving(address, tls=probe), f"gRPC health SERVING on {address}")
 
         agent = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
-                 "--robot-id", c.robot_id, *c.tls_flags(c.robot_id)]
+                 "--robot-id", c.robot_id, *c.tls_flags(c.robot_id, server=False)]
         if c.agent_log is not None:
             agent += ["--log", str(c.agent_log)]
         children = [

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from services.common.backend import Backend
 from services.common.server import ModelServer, ServerConfig, host_port, make_backend, service_definition
+from trisystem.tls import TLSConfig
 
 
 @dataclass
@@ -58,12 +59,14 @@ class RunningServer:
 @contextmanager
 def serve_in_thread(service: str, backend: str | Backend, options: dict[str, str] | None = None, *,
                     wait_ready: bool = True, timeout: float = 60.0, host: str = "127.0.0.1",
-                    metrics: bool = True) -> Iterator[RunningServer]:
+                    metrics: bool = True, tls: TLSConfig | None = None) -> Iterator[RunningServer]:
     """Run ``service`` ("brain", "cerebellum", "critic") with ``backend`` (a registry name, ``module:Class``,
-    or a ready instance) on a free port of ``host``; its metrics endpoint on another free port."""
+    or a ready instance) on a free port of ``host`` (over TLS with ``tls``); its metrics endpoint on another free
+    port."""
     definition = service_definition(service)
     instance = backend if isinstance(backend, Backend) else make_backend(definition, backend, options)
-    server = ModelServer(definition, instance, ServerConfig(host=host, port=0, metrics_port=0, metrics=metrics))
+    server = ModelServer(definition, instance, ServerConfig(host=host, port=0, metrics_port=0, metrics=metrics,
+                                                            tls=tls))
     loop = asyncio.new_event_loop()
     started = threading.Event()
     stopped = asyncio.Event()
