@@ -4,6 +4,7 @@
 #   cd docker && docker compose up --wait                       # a machine with a registry (compose networking)
 #   docker compose -f compose.yaml -f compose.host.yaml up --wait   # host networking only (see compose.host.yaml)
 #   docker compose --profile grafana up --wait                  # with the provisioned dashboard on 127.0.0.1:3000
+#   docker compose -f compose.yaml -f compose.tls.yaml up --wait    # mutual TLS on every gRPC link (README.md)
 #
 # Variables (shell or a .env file beside this one; README.md in this folder lists them all):
 #   TRISYSTEM_IMAGE       image of the five project services (default trisystem:local, built from docker/Dockerfile)
@@ -12,7 +13,8 @@
 #   TRISYSTEM_ORCHESTRATOR_LINK   host:port of the agent link the robot agent dials (default orchestrator:8701)
 #   TRISYSTEM_BRAIN_BACKEND, TRISYSTEM_CEREBELLUM_BACKEND, TRISYSTEM_CRITIC_BACKEND   backend names
 #   TRISYSTEM_TOKEN_FILE  the control-panel bearer token (default ./secrets/trisystem_token; at least 16 characters)
-# Every published port is bound to 127.0.0.1 only: put a reverse proxy with TLS in front to reach the panel remotely.
+# Every published port is bound to 127.0.0.1 only, and the gRPC links are plaintext unless compose.tls.yaml is added:
+# plaintext is for one machine only. To reach the panel remotely, serve it over HTTPS or put a TLS proxy in front.
 name: trisystem
 
 x-trisystem: &trisystem

@@ -58,8 +58,10 @@ def compose_config(*files: str, profiles: tuple[str, ...] = ()) -> dict[str, Any
     return json.loads(out.stdout)
 
 
-@pytest.mark.parametrize("files", [("compose.yaml",), ("compose.yaml", "compose.host.yaml")],
-                         ids=["compose", "compose+host"])
+@pytest.mark.parametrize("files", [("compose.yaml",), ("compose.yaml", "compose.host.yaml"),
+                                   ("compose.yaml", "compose.tls.yaml"),
+                                   ("compose.yaml", "compose.host.yaml", "compose.tls.yaml")],
+                         ids=["compose", "compose+host", "compose+tls", "compose+host+tls"])
 def test_compose_config_quiet_passes(files: tuple[str, ...]) -> None:
     cmd = [tool("docker-compose")]
     for f in files:
@@ -101,6 +103,23 @@ def test_host_override_uses_host_networking_on_loopback() -> None:
     assert "--web.listen-address=127.0.0.1:9090" in services["prometheus"]["command"]
     mounts = {v["target"]: v["source"] for v in services["prometheus"]["volumes"] if v["type"] == "bind"}
     assert mounts["/etc/prometheus/prometheus.yml"] == str(DOCKER_DIR / "prometheus" / "prometheus.yml")
+
+
+def test_tls_override_mounts_each_service_its_certificate_as_secrets() -> None:
+    from trisystem.tls import ENV
+
+    config = compose_config("compose.yaml", "compose.tls.yaml")
+    services, secrets = config["services"], config["secrets"]
+    for name in PROJECT_SERVICES:
+        env = services[name]["environment"]
+        mounted = {s["target"]: secrets[s["source"]]["file"] for s in services[name]["secrets"]}
+        own = "twin-0" if name == "agent" else name  # the agent presents its robot id's certificate
+        assert Path(mounted[env[ENV["ca"]]]).name == "ca.pem", name
+        assert Path(mounted[env[ENV["cert"]]]).name == f"{own}.pem", name
+        assert Path(mounted[env[ENV["key"]]]).name == f"{own}.key", name
+        assert env.get(ENV["mutual"]) == (None if name == "agent" else "1"), name
+        assert not any(Path(f).name == "ca.key" for f in mounted.values()), f"{name}: the CA's key is mounted"
+    assert services["orchestrator"]["secrets"][0]["source"] == "trisystem_token"  # the token secret is kept
 
 
 @pytest.mark.parametrize("dockerfile", ["Dockerfile", "Dockerfile.prometheus"])

@@ -32,6 +32,7 @@ from trisystem.tls import TLSConfig
 from trisystem.v1 import agent_pb2
 
 WAIT_S = 15.0  # every wait below polls at most this long
+HEALTHCHECK = Path(__file__).resolve().parents[2] / "docker" / "healthcheck.py"
 
 
 class OrchestratorThread:
@@ -175,6 +176,9 @@ def test_the_panel_serves_https_with_the_bearer_token(pki, tmp_path: Path) -> No
         status, body = _get(f"{url}/api/tasks", context, data=task, method="POST",
                             headers={**headers, "Authorization": f"Bearer {token}"})
         assert status == 404 and b"not connected" in body  # authorised; no robot is connected
+        probe = subprocess.run([sys.executable, str(HEALTHCHECK), "http", f"{url}/api/health"], capture_output=True,
+                               text=True, timeout=30, env={**env, "TRISYSTEM_TLS_CA": str(cert.ca)})
+        assert probe.returncode == 0, probe.stdout  # the container probe verifies the panel against the CA
     finally:
         proc.terminate()
         proc.wait(10)
