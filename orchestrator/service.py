@@ -97,8 +97,13 @@ class Orchestrator:
         else:
             self._gate = TLSGate(tls, LINK, _count_refusal)
             self._server.add_insecure_port(self._gate.inner)
+            try:
+                bound = self._gate.bind(host, port)
+            except OSError as e:
+                await self._gate.stop()
+                raise OSError(f"cannot listen on {host}:{port}: {e}") from e
             await self._server.start()
-            bound = await self._gate.start(host, port)
+            self._gate.start()
         self.link_port = bound
         return bound
 

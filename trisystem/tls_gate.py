@@ -42,7 +42,8 @@ def log_refusal(link: str, address: str, reason: str, detail: str) -> None:
 
 
 class TLSGate:
-    """TLS on ``host:port`` in front of a gRPC server listening on ``inner`` (``add_insecure_port(gate.inner)``)."""
+    """TLS on ``host:port`` in front of a gRPC server listening on ``inner``: ``add_insecure_port(gate.inner)``,
+    ``bind``, start the gRPC server, then ``start`` the gate."""
 
     def __init__(self, config: TLSConfig, link: str, on_refused: Callable[[str], None] | None = None,
                  handshake_timeout_s: float = 10.0) -> None:
@@ -59,14 +60,19 @@ class TLSGate:
         self._peers: dict[str, Peer] = {}
         self._connections = 0
 
-    async def start(self, host: str, port: int) -> int:
+    def bind(self, host: str, port: int) -> int:
         """Listen on ``host:port`` (0 picks a port); the bound port. ``OSError`` if it is taken."""
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         listener = socket.create_server((host.strip("[]"), port), family=family)
         listener.setblocking(False)
         self._listener = listener
-        self._accepting = asyncio.create_task(self._accept(), name=f"tls-gate-{self.link}")
         return int(listener.getsockname()[1])
+
+    def start(self) -> None:
+        """Begin accepting connections (from the running event loop), once the gRPC server listens on ``inner``."""
+        if self._listener is None:
+            raise RuntimeError("bind() the gate before starting it")
+        self._accepting = asyncio.create_task(self._accept(), name=f"tls-gate-{self.link}")
 
     def peer(self, grpc_peer: str) -> Peer | None:
         """Who is behind the gRPC connection ``context.peer()`` names; None if it did not come through the gate."""

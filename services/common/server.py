@@ -193,32 +193,42 @@ class ModelServer:
             await self._health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         reflection.enable_server_reflection(
             (self.service.grpc_name, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-        address = host_port(cfg.host, cfg.port)
-        if cfg.tls is None:
-            try:
-                self.port = server.add_insecure_port(address)
-            except RuntimeError as e:
-                raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
-            if self.port == 0:
-                raise OSError(f"{self.service.name}: cannot listen on {address}")
-        else:
-            self._gate = TLSGate(cfg.tls, self.service.name, self.metrics.tls_refused)
-            server.add_insecure_port(self._gate.inner)
-            try:
-                self.port = await self._gate.start(cfg.host, cfg.port)
-            except OSError as e:
+        try:
+            self.port = self._listen(server)
+            if cfg.metrics:
+                wanted = cfg.metrics_port if cfg.metrics_port is not None else (
+                    cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
+                try:
+                    self.metrics_port = self.metrics.start_http(cfg.host, wanted)
+                except OSError as e:
+                    raise OSError(f"{self.service.name}: cannot serve metrics on {cfg.host}:{wanted}: {e}") from e
+        except OSError:
+            if self._gate is not None:
                 await self._gate.stop()
-                raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
-        if cfg.metrics:
-            wanted = cfg.metrics_port if cfg.metrics_port is not None else (
-                cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
-            try:
-                self.metrics_port = self.metrics.start_http(cfg.host, wanted)
-            except OSError as e:
-                raise OSError(f"{self.service.name}: cannot serve metrics on {cfg.host}:{wanted}: {e}") from e
+                self._gate = None
+            raise
         self._server = server
         await server.start()
+        if self._gate is not None:
+            self._gate.start()
         self._load_task = asyncio.create_task(self._load(), name=f"{self.service.name}-load")
+
+    def _listen(self, server: grpc.aio.Server) -> int:
+        """Bind the gRPC port; with TLS, a private socket behind a ``TLSGate`` on the port. The port clients dial."""
+        cfg = self.config
+        address = host_port(cfg.host, cfg.port)
+        try:
+            if cfg.tls is None:
+                port = server.add_insecure_port(address)
+            else:
+                self._gate = TLSGate(cfg.tls, self.service.name, self.metrics.tls_refused)
+                server.add_insecure_port(self._gate.inner)
+                port = self._gate.bind(cfg.host, cfg.port)
+        except (RuntimeError, OSError) as e:
+            raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
+        if port == 0:
+            raise OSError(f"{self.service.name}: cannot listen on {address}")
+        return port
 
     async def _load(self) -> None:
         t0 = time.monotonic()
