@@ -12,7 +12,6 @@ import argparse
 import asyncio
 import json
 import logging
-import os
 import signal
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,9 +38,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="address the HTTP server binds instead of --host (e.g. the panel on loopback only)")
     parser.add_argument("--link-port", type=int, default=defaults.LINK_PORT, help="AgentLink gRPC port")
     parser.add_argument("--http-port", type=int, default=defaults.HTTP_PORT, help="panel, REST API and /metrics")
-    parser.add_argument("--https-cert", type=Path, default=_env_path(HTTPS_ENV["cert"]),
+    parser.add_argument("--https-cert", type=Path, default=tls.env_path(HTTPS_ENV["cert"]),
                         help=f"serve the panel over HTTPS with this certificate (PEM; ${HTTPS_ENV['cert']})")
-    parser.add_argument("--https-key", type=Path, default=_env_path(HTTPS_ENV["key"]),
+    parser.add_argument("--https-key", type=Path, default=tls.env_path(HTTPS_ENV["key"]),
                         help=f"the HTTPS certificate's private key (${HTTPS_ENV['key']})")
     parser.add_argument("--brain", default=defaults.address(defaults.BRAIN_PORT), help="Brain server address")
     parser.add_argument("--cerebellum", default=defaults.address(defaults.CEREBELLUM_PORT),
@@ -96,11 +95,6 @@ def https_from_args(args: argparse.Namespace) -> HTTPSConfig | None:
     return HTTPSConfig(args.https_cert, args.https_key)
 
 
-def _env_path(name: str) -> Path | None:
-    value = os.environ.get(name, "")
-    return Path(value) if value else None
-
-
 def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
     """The orchestrator's configuration from the command line; ``ValueError`` for bad values."""
     tau_by: dict[str, float] = {}
@@ -144,8 +138,7 @@ async def serve(config: OrchestratorConfig, host: str, link_port: int, http_port
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
-    link_security = "plaintext" if config.tls is None else ("mutual TLS" if config.tls.mutual else "TLS")
-    log.info("orchestrator: AgentLink on %s:%d (%s), %s on %s:%d", host, bound, link_security,
+    log.info("orchestrator: AgentLink on %s:%d (%s), %s on %s:%d", host, bound, tls.describe(config.tls),
              "HTTPS" if https else "HTTP", http_host, http_port)
     try:
         await server.serve()

@@ -64,8 +64,7 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _shutdown)
     signal.signal(signal.SIGINT, _shutdown)
     agent.start()
-    security = "plaintext" if link.tls is None else "TLS"
-    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator} ({security})", flush=True)
+    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator} ({tls.describe(link.tls)})", flush=True)
     try:
         agent.wait()
     finally:

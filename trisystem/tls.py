@@ -133,11 +133,11 @@ def _load_chain(context: ssl.SSLContext, cert: Path, key: Path) -> None:
 def add_arguments(parser: argparse.ArgumentParser, *, server: bool) -> None:
     """The ``--tls-*`` flags (defaults from ``TRISYSTEM_TLS_*``); ``server`` adds ``--tls-mutual``."""
     group = parser.add_argument_group("TLS (plaintext when --tls-ca is not given; plaintext is for loopback only)")
-    group.add_argument("--tls-ca", type=Path, default=_env_path("ca"),
+    group.add_argument("--tls-ca", type=Path, default=env_path(ENV["ca"]),
                        help=f"CA certificate that signs the peers (PEM); turns TLS on (${ENV['ca']})")
-    group.add_argument("--tls-cert", type=Path, default=_env_path("cert"),
+    group.add_argument("--tls-cert", type=Path, default=env_path(ENV["cert"]),
                        help=f"this process's certificate (${ENV['cert']})")
-    group.add_argument("--tls-key", type=Path, default=_env_path("key"), help=f"its private key (${ENV['key']})")
+    group.add_argument("--tls-key", type=Path, default=env_path(ENV["key"]), help=f"its private key (${ENV['key']})")
     if server:
         group.add_argument("--tls-mutual", action=argparse.BooleanOptionalAction, default=None,
                            help=f"require client certificates signed by the CA (${ENV['mutual']}; default off)")
@@ -157,9 +157,17 @@ def from_args(args: argparse.Namespace, *, server: bool) -> TLSConfig | None:
     return config
 
 
-def _env_path(name: str) -> Path | None:
-    value = os.environ.get(ENV[name], "")
+def env_path(variable: str) -> Path | None:
+    """The path in environment variable ``variable``, or None when it is unset or empty."""
+    value = os.environ.get(variable, "")
     return Path(value) if value else None
+
+
+def describe(config: TLSConfig | None) -> str:
+    """How a link is secured, for start-up lines: "plaintext", "TLS" or "mutual TLS"."""
+    if config is None:
+        return "plaintext"
+    return "mutual TLS" if config.mutual else "TLS"
 
 
 def _env_mutual() -> bool:

@@ -10,8 +10,9 @@ server's ``context.peer()`` names that connection and ``peer()`` says who is beh
 warning naming the link, the peer's address and why, and calls ``on_refused(reason)``, which each process points
 at its ``trisystem_tls_refused_total{link,reason}`` counter.
 
-Measured on this machine (2 cores, one 450 kB unary request per call): gRPC's own TLS p50 1.9 ms, through the gate
-2.5-2.9 ms (plaintext 1.9-2.6 ms).
+Its cost, measured on this 2-core machine while other jobs ran (p50 of 300 unary calls on loopback, client and
+server in one process): a 450 kB request 3.0-3.2 ms through the gate, 2.0-2.3 ms over gRPC's own TLS, 1.3-1.6 ms
+plaintext; a 40 kB one 1.3-1.4, 1.0-1.1 and 0.8-1.0 ms.
 """
 
 from __future__ import annotations
@@ -32,8 +33,6 @@ from trisystem.tls import Peer, TLSConfig
 log = logging.getLogger("trisystem.tls")
 
 TLS_HANDSHAKE_RECORD = b"\x16"
-_CHUNK = 256 * 1024
-_LIMIT = 4 * _CHUNK  # a StreamReader pauses its socket beyond twice this
 
 
 def log_refusal(link: str, address: str, reason: str, detail: str) -> None:
@@ -121,9 +120,9 @@ class TLSGate:
                 self._refuse(address, "plaintext", "the peer did not start TLS (a client without TLS settings?); "
                              "this link requires TLS")
                 return
-            streams = await self._handshake(conn, address)
-            if streams is not None:
-                await self._forward(*streams, address)
+            handshake = await self._handshake(conn, address)
+            if handshake is not None:
+                await self._forward(*handshake, address)
 
     async def _first_byte(self, conn: socket.socket) -> bytes:
         loop = asyncio.get_running_loop()
@@ -140,13 +139,11 @@ class TLSGate:
             loop.remove_reader(conn.fileno())
         return conn.recv(1, socket.MSG_PEEK)
 
-    async def _handshake(self, conn: socket.socket,
-                         address: str) -> tuple[asyncio.StreamReader, asyncio.StreamWriter, Peer] | None:
+    async def _handshake(self, conn: socket.socket, address: str) -> tuple[_Pipe, Peer] | None:
         loop = asyncio.get_running_loop()
-        reader = asyncio.StreamReader(limit=_LIMIT)
-        protocol = asyncio.StreamReaderProtocol(reader)
+        outer = _Pipe()
         try:
-            transport, _ = await loop.connect_accepted_socket(lambda: protocol, conn, ssl=self._context,
+            transport, _ = await loop.connect_accepted_socket(lambda: outer, conn, ssl=self._context,
                                                               ssl_handshake_timeout=self.handshake_timeout_s)
         except ssl.SSLCertVerificationError as e:
             self._refuse(address, "untrusted_certificate",
@@ -162,47 +159,83 @@ class TLSGate:
         except (OSError, TimeoutError) as e:
             self._refuse(address, "handshake_failed", f"TLS handshake failed: {e or type(e).__name__}")
             return None
-        writer = asyncio.StreamWriter(transport, protocol, reader, loop)
-        return reader, writer, _peer(address, transport.get_extra_info("peercert"))
+        return outer, _peer(address, transport.get_extra_info("peercert"))
 
-    async def _forward(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, peer: Peer,
-                       address: str) -> None:
+    async def _forward(self, outer: _Pipe, peer: Peer, address: str) -> None:
         loop = asyncio.get_running_loop()
         self._connections += 1
         path = self._dir / f"peer-{self._connections}"
-        inner = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        inner_socket = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            inner.bind(str(path))
-            inner.setblocking(False)
-            await loop.sock_connect(inner, str(self._socket))
-            inner_reader, inner_writer = await asyncio.open_unix_connection(sock=inner, limit=_LIMIT)
+            inner_socket.bind(str(path))
+            inner_socket.setblocking(False)
+            await loop.sock_connect(inner_socket, str(self._socket))
+            _, inner = await loop.create_unix_connection(_Pipe, sock=inner_socket)
         except OSError as e:
             log.error("TLS: %s link cannot reach its gRPC server for %s: %s", self.link, address, e)
-            inner.close()
-            writer.close()
+            inner_socket.close()
+            outer.close()
             path.unlink(missing_ok=True)
             return
         key = f"unix:{path}"
         self._peers[key] = peer
         try:
-            await asyncio.gather(_pump(reader, inner_writer), _pump(inner_reader, writer))
+            await _Pipe.join(outer, inner)
         finally:
             del self._peers[key]
             path.unlink(missing_ok=True)
-            writer.close()
-            inner_writer.close()
+            outer.close()
+            inner.close()
 
 
-async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-    """Copy until either side ends; closing ``writer`` ends the pump of the other direction too."""
-    try:
-        while data := await reader.read(_CHUNK):
-            writer.write(data)
-            await writer.drain()
-    except OSError:  # reset by the peer, or a TLS error after the handshake (ssl.SSLError is an OSError)
-        pass
-    finally:
-        writer.close()
+class _Pipe(asyncio.Protocol):
+    """One side of a forwarded connection: what it receives is written to the other side, it stops reading while
+    the other side cannot write, and either side's end closes both."""
+
+    def __init__(self) -> None:
+        self.transport: asyncio.Transport | None = None
+        self.other: _Pipe | None = None
+        self.closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    @staticmethod
+    async def join(a: _Pipe, b: _Pipe) -> None:
+        """Forward between ``a`` and ``b`` until either closes."""
+        a.other, b.other = b, a
+        for side in (a, b):
+            if side.transport is not None:
+                side.transport.resume_reading()
+        await asyncio.wait([a.closed, b.closed], return_when=asyncio.FIRST_COMPLETED)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        transport.pause_reading()  # until join(): nothing may arrive before the other side exists
+
+    def data_received(self, data: bytes) -> None:
+        if self.other is not None and self.other.transport is not None:
+            self.other.transport.write(data)
+
+    def eof_received(self) -> bool:
+        return False  # close the transport: HTTP/2 never half-closes
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.closed.done():
+            self.closed.set_result(None)
+        if self.other is not None:
+            self.other.close()
+
+    def pause_writing(self) -> None:
+        if self.other is not None and self.other.transport is not None:
+            self.other.transport.pause_reading()
+
+    def resume_writing(self) -> None:
+        if self.other is not None and self.other.transport is not None:
+            self.other.transport.resume_reading()
+
+    def close(self) -> None:
+        """Close this side (idempotent)."""
+        if self.transport is not None:
+            self.transport.close()
 
 
 def _address(addr: Any) -> str:

@@ -34,7 +34,7 @@ from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
 from trisystem import defaults, vocabulary
 from trisystem.observation import RobotObservation
-from trisystem.tls import TLSConfig
+from trisystem.tls import TLSConfig, describe
 from trisystem.tls_gate import TLSGate
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
@@ -371,9 +371,8 @@ async def serve(service: ServiceDefinition, backend: Backend, config: ServerConf
         loop.add_signal_handler(sig, on_signal, sig)
     metrics = (f", metrics on http://{host_port(config.host, server.metrics_port)}/metrics"
                if server.metrics_port else "")
-    security = "plaintext" if config.tls is None else ("mutual TLS" if config.tls.mutual else "TLS")
-    log.info("%s (%s backend) listening on %s (%s)%s", service.name, server.backend_name, server.address, security,
-             metrics)
+    log.info("%s (%s backend) listening on %s (%s)%s", service.name, server.backend_name, server.address,
+             describe(config.tls), metrics)
     stopping = asyncio.create_task(stop.wait())
     loading = asyncio.create_task(server.wait_loaded())
     await asyncio.wait({stopping, loading}, return_when=asyncio.FIRST_COMPLETED)
