@@ -5,8 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
-# prometheus (server + promtool) and chromium back the observability and browser tests.
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libopengl0 libgl1 prometheus chromium; do
+# prometheus (server + promtool) and chromium back the observability and browser tests; iproute2 (ip, ss) the
+# two-host test in network namespaces.
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libopengl0 libgl1 prometheus chromium iproute2; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
