@@ -3,7 +3,7 @@
 
     trisystem certs init  --dir certs                                   # certs/ca.pem, certs/ca.key
     trisystem certs issue server orchestrator --dir certs --host model-host --ip 192.0.2.2
-    trisystem certs issue client orchestrator --dir certs               # the orchestrator dialling the model servers
+    trisystem certs issue client operator --dir certs                   # a process that only dials
     trisystem certs issue robot twin-0 --dir certs                      # a robot agent: its id in the certificate
 
 A robot certificate carries the robot id as the URI ``spiffe://trisystem/robot/<id>`` in its subject alternative
@@ -173,8 +173,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing CA")
     p.set_defaults(func=_init)
     p = sub.add_parser("issue", help="sign a server, client or robot certificate with the CA")
-    p.add_argument("kind", choices=KINDS, help="server: a gRPC or HTTPS server; client: the orchestrator towards "
-                   "the model servers; robot: a robot agent (its robot id goes into the certificate)")
+    p.add_argument("kind", choices=KINDS, help="server: a gRPC or HTTPS server (also its client certificate); "
+                   "client: a process that only dials, e.g. an operator's tool; robot: a robot agent (its robot id "
+                   "goes into the certificate)")
     p.add_argument("name", help="the server's name (also a DNS SAN), the client's name, or the robot id")
     p.add_argument("--dir", type=Path, default=Path("certs"), help="the CA's directory (default ./certs)")
     p.add_argument("--host", action="append", default=[], help="a DNS name the server is dialled at (repeatable)")
