@@ -37,10 +37,13 @@ from orchestrator.session_config import SessionConfig
 from orchestrator.store import TaskStore
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from trisystem import codec, defaults, vocabulary
+from trisystem.tls import ROBOT_URI_PREFIX, TLSConfig
+from trisystem.tls_gate import TLSGate, log_refusal
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
 
 JPEG_QUALITY = 85
 log = logging.getLogger(__name__)
+LINK = "agent"  # the agent link's name in logs and in trisystem_tls_refused_total{link}
 
 
 def trisystem_home() -> Path:
@@ -62,6 +65,9 @@ class OrchestratorConfig:
     tasks_kept: int = 500  # finished tasks kept for the API, in memory and in the store (their run dirs stay on disk)
     reports: bool = True  # head-camera video and timeline PNG per run (orchestrator.report), where available
     link_silence_s: float = 5.0  # a robot's stream silent this long may be taken over by a new one (admission)
+    # None: plaintext (loopback only). Else TLS on the agent link (a TLSGate) and towards the model servers, with
+    # this process's certificate; with ``mutual``, a robot's certificate must name the robot id it announces.
+    tls: TLSConfig | None = None
 
     def __post_init__(self) -> None:
         if not self.link_silence_s > 0:
@@ -85,6 +91,7 @@ class Orchestrator:
         self._jpeg_cache: dict[str, tuple[int, bytes]] = {}
         self._clients: ModelClients | None = None
         self._server: grpc.aio.Server | None = None
+        self._gate: TLSGate | None = None
         self.link_port: int | None = None
 
     # ----------------------------------------------------------------------------------------------- process
@@ -94,14 +101,26 @@ class Orchestrator:
         self._store = TaskStore(self._home() / "runs" / store.STORE_NAME)
         self._past = {status.id: status for status in self._store.recover(self.config.tasks_kept)}
         self.hub.listen(self._persist)
-        self._clients = ModelClients(self.config.endpoints, self.config.deadlines)
+        tls = self.config.tls
+        self._clients = ModelClients(self.config.endpoints, self.config.deadlines, tls)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                                                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
         agent_pb2_grpc.add_AgentLinkServicer_to_server(AgentLinkService(self), self._server)
-        bound = self._server.add_insecure_port(f"{host}:{port}")
-        if bound == 0:
-            raise OSError(f"cannot listen on {host}:{port}")
-        await self._server.start()
+        if tls is None:
+            bound = self._server.add_insecure_port(f"{host}:{port}")
+            if bound == 0:
+                raise OSError(f"cannot listen on {host}:{port}")
+            await self._server.start()
+        else:
+            self._gate = TLSGate(tls, LINK, _count_refusal)
+            self._server.add_insecure_port(self._gate.inner)
+            try:
+                bound = self._gate.bind(host, port)
+            except OSError as e:
+                await self._gate.stop()
+                raise OSError(f"cannot listen on {host}:{port}: {e}") from e
+            await self._server.start()
+            self._gate.start()
         self.link_port = bound
         return bound
 
@@ -116,6 +135,8 @@ class Orchestrator:
             link.close()
         if self._server is not None:
             await self._server.stop(grace)
+        if self._gate is not None:
+            await self._gate.stop()
         if self._clients is not None:
             await self._clients.close()
         self.hub.close()
@@ -265,6 +286,28 @@ class Orchestrator:
         for tid in list(self._past)[max(0, self.config.tasks_kept - len(self._sessions)):]:
             del self._past[tid]
 
+    def admit(self, robot_id: str, grpc_peer: str) -> tuple[str, admission.Refusal | None]:
+        """The address of the agent behind ``grpc_peer``, and why it may not connect as ``robot_id`` (None: it may).
+
+        Under mutual TLS its certificate must name that robot; such a refusal is logged and counted as a TLS one."""
+        tls = self.config.tls
+        if self._gate is None or tls is None:
+            return grpc_peer, None
+        peer = self._gate.peer(grpc_peer)
+        if peer is None:  # the private gRPC socket reached without the gate: only this process's user can
+            return grpc_peer, _tls_refusal(grpc_peer, "no_tls", "the connection did not come through the TLS gate")
+        if not tls.mutual:
+            return peer.address, None
+        if peer.robot_id is None:
+            return peer.address, _tls_refusal(
+                peer.address, "no_robot_identity", f"its certificate names no robot (robot certificates carry "
+                f"{ROBOT_URI_PREFIX}<id>: `trisystem certs issue robot {robot_id}`)")
+        if peer.robot_id != robot_id:
+            return peer.address, _tls_refusal(
+                peer.address, "robot_id_mismatch",
+                f"it announced robot {robot_id!r} but its certificate is robot {peer.robot_id!r}")
+        return peer.address, None
+
     def register(self, link: RobotLink) -> admission.Refusal | None:
         """An agent said hello: register it, or return why it is refused (its robot id is held by a live stream).
         A stream that fell silent is replaced."""
@@ -303,12 +346,15 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             first = await anext(aiter(request_iterator))
         except StopAsyncIteration:
             return
+        peer = context.peer()
         refusal = admission.hello_refusal(first)
         if refusal is None:
-            link = RobotLink(first.hello, peer=context.peer())
+            peer, refusal = self.orch.admit(first.hello.robot_id, peer)
+        if refusal is None:
+            link = RobotLink(first.hello, peer=peer)
             refusal = self.orch.register(link)
         if refusal is not None:
-            admission.record(refusal, first.hello.robot_id, context.peer())
+            admission.record(refusal, first.hello.robot_id, peer)
             await context.abort(refusal.code, refusal.message)  # raises: the stream ends with this status
         await context.send_initial_metadata((defaults.LINK_ACCEPTED_HEADER,))
         reader = asyncio.create_task(self._read(request_iterator, link))
@@ -335,6 +381,17 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             pass
         finally:
             link.close()
+
+
+def _count_refusal(reason: str) -> None:
+    metrics.TLS_REFUSED.labels(link=LINK, reason=reason).inc()
+
+
+def _tls_refusal(address: str, reason: str, detail: str) -> admission.Refusal:
+    """A peer whose certificate does not admit it, in the TLS gate's log line and metric."""
+    log_refusal(LINK, address, reason, detail)
+    _count_refusal(reason)
+    return admission.Refusal(grpc.StatusCode.PERMISSION_DENIED, reason, f"refused: {detail}")
 
 
 def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:

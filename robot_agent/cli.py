@@ -10,12 +10,13 @@ import argparse
 import importlib
 import logging
 import signal
+import sys
 from pathlib import Path
 
 from robot_agent.agent import Agent, AgentConfig
 from robot_agent.link import LinkConfig
 from robot_agent.robot import Robot
-from trisystem import defaults
+from trisystem import defaults, tls
 
 # robot kind -> "module:factory", the factory taking no arguments; imported only when chosen
 ROBOTS: dict[str, str] = {"twin": "robot_agent.twin.robot:TwinRobot"}
@@ -43,16 +44,21 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="wall: the control rate in real time; sim: a tick runs only when the orchestrator says "
                         "so (lockstep, for evaluation on the twin)")
     parser.add_argument("-v", "--verbose", action="store_true")
+    tls.add_arguments(parser, server=False)
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s agent %(levelname)s %(message)s")
+    try:
+        link = LinkConfig(target=args.orchestrator, tls=tls.from_args(args, server=False))
+    except ValueError as e:
+        print(f"trisystem agent: {e}", file=sys.stderr)
+        return 2
     robot = make_robot(args.robot)
-    config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=LinkConfig(target=args.orchestrator),
-                         capture_hz=args.capture_hz, jpeg_quality=args.jpeg_quality, log_path=args.log,
-                         lockstep=args.clock == "sim")
+    config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=link, capture_hz=args.capture_hz,
+                         jpeg_quality=args.jpeg_quality, log_path=args.log, lockstep=args.clock == "sim")
     agent = Agent(robot, config)
 
     def _shutdown(signum: int, frame: object) -> None:
@@ -61,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _shutdown)
     signal.signal(signal.SIGINT, _shutdown)
     agent.start()
-    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator}", flush=True)
+    print(f"agent {args.robot_id} ({args.robot}) dialing {args.orchestrator} ({tls.describe(link.tls)})", flush=True)
     try:
         agent.wait()
     finally:

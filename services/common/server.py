@@ -34,6 +34,8 @@ from services.common.metrics import ServerMetrics
 from services.common.requests import decode_observation
 from trisystem import defaults, vocabulary
 from trisystem.observation import RobotObservation
+from trisystem.tls import TLSConfig, describe
+from trisystem.tls_gate import TLSGate
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
@@ -65,6 +67,7 @@ class ServerConfig:
     max_message_bytes: int = MAX_MESSAGE_BYTES
     robot_cameras: tuple[str, ...] = CAMERAS  # frames from any other camera are malformed
     grace_seconds: float = 0.25  # in-flight RPCs get this long on stop; keeps SIGTERM -> exit well under 1 s
+    tls: TLSConfig | None = None  # None: plaintext (loopback only); else TLS through a TLSGate on the port
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,7 @@ class ModelServer:
         self._worker = WorkerThread(f"{service.name}-model")
         self._health = health.aio.HealthServicer()
         self._server: grpc.aio.Server | None = None
+        self._gate: TLSGate | None = None
         self._load_task: asyncio.Task[None] | None = None
 
     @property
@@ -189,23 +193,42 @@ class ModelServer:
             await self._health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         reflection.enable_server_reflection(
             (self.service.grpc_name, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-        address = host_port(cfg.host, cfg.port)
         try:
-            self.port = server.add_insecure_port(address)
-        except RuntimeError as e:
-            raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
-        if self.port == 0:
-            raise OSError(f"{self.service.name}: cannot listen on {address}")
-        if cfg.metrics:
-            wanted = cfg.metrics_port if cfg.metrics_port is not None else (
-                cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
-            try:
-                self.metrics_port = self.metrics.start_http(cfg.host, wanted)
-            except OSError as e:
-                raise OSError(f"{self.service.name}: cannot serve metrics on {cfg.host}:{wanted}: {e}") from e
+            self.port = self._listen(server)
+            if cfg.metrics:
+                wanted = cfg.metrics_port if cfg.metrics_port is not None else (
+                    cfg.port + defaults.METRICS_OFFSET if cfg.port else 0)
+                try:
+                    self.metrics_port = self.metrics.start_http(cfg.host, wanted)
+                except OSError as e:
+                    raise OSError(f"{self.service.name}: cannot serve metrics on {cfg.host}:{wanted}: {e}") from e
+        except OSError:
+            if self._gate is not None:
+                await self._gate.stop()
+                self._gate = None
+            raise
         self._server = server
         await server.start()
+        if self._gate is not None:
+            self._gate.start()
         self._load_task = asyncio.create_task(self._load(), name=f"{self.service.name}-load")
+
+    def _listen(self, server: grpc.aio.Server) -> int:
+        """Bind the gRPC port; with TLS, a private socket behind a ``TLSGate`` on the port. The port clients dial."""
+        cfg = self.config
+        address = host_port(cfg.host, cfg.port)
+        try:
+            if cfg.tls is None:
+                port = server.add_insecure_port(address)
+            else:
+                self._gate = TLSGate(cfg.tls, self.service.name, self.metrics.tls_refused)
+                server.add_insecure_port(self._gate.inner)
+                port = self._gate.bind(cfg.host, cfg.port)
+        except (RuntimeError, OSError) as e:
+            raise OSError(f"{self.service.name}: cannot listen on {address}: {e}") from e
+        if port == 0:
+            raise OSError(f"{self.service.name}: cannot listen on {address}")
+        return port
 
     async def _load(self) -> None:
         t0 = time.monotonic()
@@ -252,6 +275,9 @@ class ModelServer:
         if self._server is not None:
             await self._server.stop(self.config.grace_seconds if grace is None else grace)
             self._server = None
+        if self._gate is not None:
+            await self._gate.stop()
+            self._gate = None
         if self._load_task is not None and not self._load_task.done():
             self._load_task.cancel()
         self._worker.shutdown(wait=False, cancel_futures=True)
@@ -345,7 +371,8 @@ async def serve(service: ServiceDefinition, backend: Backend, config: ServerConf
         loop.add_signal_handler(sig, on_signal, sig)
     metrics = (f", metrics on http://{host_port(config.host, server.metrics_port)}/metrics"
                if server.metrics_port else "")
-    log.info("%s (%s backend) listening on %s%s", service.name, server.backend_name, server.address, metrics)
+    log.info("%s (%s backend) listening on %s (%s)%s", service.name, server.backend_name, server.address,
+             describe(config.tls), metrics)
     stopping = asyncio.create_task(stop.wait())
     loading = asyncio.create_task(server.wait_loaded())
     await asyncio.wait({stopping, loading}, return_when=asyncio.FIRST_COMPLETED)

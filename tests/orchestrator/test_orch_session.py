@@ -123,7 +123,8 @@ def test_tri_episode_with_a_fallen_cup(tmp_path: Path) -> None:
                 assert chunk_epochs_respect_flushes(bot)
                 assert bot.starts == 1 and bot.resets == 0
                 assert bot.down[0].WhichOneof("msg") == "start" and bot.down[0].start.scenario == "fallen"
-                assert bot.down[-1].WhichOneof("msg") == "stop"
+                # the stop is queued last, after the episode end's flush, and reaches the agent asynchronously
+                await until(lambda: bot.down[-1].WhichOneof("msg") == "stop", what="the stop to reach the agent")
                 summary = json.loads((Path(status.run_dir or "") / "summary.json").read_text())
                 assert summary["outcome"] == "succeeded"
                 assert summary["subtasks"] == [LARGE, SMALL, RECOVERY, SMALL, CUP, VOCAB.terminal]
@@ -159,10 +160,10 @@ def test_stagnation_resets_the_robot_and_tells_the_brain(tmp_path: Path) -> None
             async with running(config(st, tmp_path, n_stag=5), "stag1") as (orch, bot):
                 tid = await orch.start_task(TaskRequest(instruction=VOCAB.instruction, robot="stag1"))
                 await until(lambda: orch.task(tid).preemptions.get("stagnation", 0) >= 2, what="two stagnations")
+                await until(lambda: bot.resets >= 2, what="two resets to reach the agent")  # they go asynchronously
                 status = await orch.stop_task(tid)
                 assert status.state == "stopped"
                 assert set(status.preemptions) == {"stagnation"}
-                assert bot.resets >= 2
                 assert (VOCAB.memory_stagnation, LARGE) in st.brain.calls
                 kinds = [m.WhichOneof("msg") for m in bot.down]
                 first_reset = kinds.index("reset")
