@@ -6,6 +6,7 @@ import asyncio
 import time
 from collections.abc import AsyncIterator, Callable
 
+from orchestrator.uplink import UplinkError
 from trisystem.v1 import agent_pb2, common_pb2
 
 
@@ -28,6 +29,7 @@ class RobotLink:
         # new episode (or a new connection of the same robot) must continue above it, never restart at 0.
         self.epoch = 0
         self.closed = asyncio.Event()
+        self.error: UplinkError | None = None  # why the orchestrator ended the stream, if it did
         self.on_observation: Callable[[common_pb2.Observation], None] | None = None
         self.on_report: Callable[[agent_pb2.AgentReport], None] | None = None
         self._outbox: asyncio.Queue[agent_pb2.AgentDown | None] = asyncio.Queue()
@@ -53,9 +55,11 @@ class RobotLink:
         if self.on_report is not None:
             self.on_report(report)
 
-    def close(self) -> None:
-        """The stream ended: wake the writer and anyone waiting on ``closed``."""
+    def close(self, error: UplinkError | None = None) -> None:
+        """The stream ended (``error``: the orchestrator refused a message): wake the writer and anyone waiting on
+        ``closed``."""
         if not self.closed.is_set():
+            self.error = error
             self.closed.set()
             self._outbox.put_nowait(None)
 

@@ -39,6 +39,9 @@ BRAIN_NO_PLAN = Counter("trisystem_brain_no_plan", "Brain answers refused as no 
                         "subtask with enough probability); the query is asked again", ["robot"], registry=REGISTRY)
 CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped on arrival, by why",
                            ["robot", "reason"], registry=REGISTRY)
+LINK_REFUSED = Counter("trisystem_link_refused", "AgentLink streams the orchestrator ended over a malformed "
+                       "message, by what was wrong (robot empty for a bad hello)", ["robot", "reason"],
+                       registry=REGISTRY)
 CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",
                            ["robot"], registry=REGISTRY)
 CRITIC_VALUE = Gauge("trisystem_critic_value", "Latest Critic progress value V_t in [-1, 0]", ["robot"],

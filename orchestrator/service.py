@@ -11,14 +11,14 @@ import asyncio
 import dataclasses
 import importlib
 import importlib.util
+import logging
 import os
-import re
 import secrets
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import grpc
 import grpc.aio
@@ -31,10 +31,14 @@ from orchestrator.recorder import FrameSink, RunRecorder
 from orchestrator.scheduler import Scheduler, SchedulerConfig
 from orchestrator.session import HEAD_CAMERA, Session, SessionConfig
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
+from orchestrator.uplink import Uplink, UplinkError, check_hello
 from trisystem import codec, defaults, vocabulary
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
+from trisystem.wire import Unparsable, generic_handler
 
 JPEG_QUALITY = 85
+
+log = logging.getLogger("trisystem.orchestrator")
 
 
 def trisystem_home() -> Path:
@@ -80,7 +84,9 @@ class Orchestrator:
         self._clients = ModelClients(self.config.endpoints, self.config.deadlines)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                                                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
-        agent_pb2_grpc.add_AgentLinkServicer_to_server(AgentLinkService(self), self._server)
+        service = AgentLinkService(self)
+        self._server.add_generic_rpc_handlers((generic_handler(agent_pb2.DESCRIPTOR.services_by_name["AgentLink"],
+                                                               {"Connect": service.Connect}),))
         bound = self._server.add_insecure_port(f"{host}:{port}")
         if bound == 0:
             raise OSError(f"cannot listen on {host}:{port}")
@@ -246,20 +252,23 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
     def __init__(self, orchestrator: Orchestrator) -> None:
         self.orch = orchestrator
 
-    async def Connect(self, request_iterator: AsyncIterator[agent_pb2.AgentUp],  # noqa: N802 (gRPC's name)
+    async def Connect(self, request_iterator: AsyncIterator[agent_pb2.AgentUp | Unparsable],  # noqa: N802
                       context: grpc.aio.ServicerContext) -> AsyncIterator[agent_pb2.AgentDown]:
         try:
             first = await anext(aiter(request_iterator))
         except StopAsyncIteration:
             return
-        if first.WhichOneof("msg") != "hello":
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message on AgentLink must be a hello")
-        problem = _hello_problem(first.hello)
-        if problem:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad hello: {problem}")
+        try:
+            if isinstance(first, Unparsable):
+                raise UplinkError("unparsable", f"message 1 is {first.reason}")
+            if first.WhichOneof("msg") != "hello":
+                raise UplinkError("no_hello", "the first message on AgentLink must be a hello")
+            check_hello(first.hello)
+        except UplinkError as e:
+            await _refuse(context, "", e)
         link = RobotLink(first.hello, peer=context.peer())
         self.orch.register(link)
-        reader = asyncio.create_task(self._read(request_iterator, link))
+        reader = asyncio.create_task(self._read(request_iterator, link, Uplink(first.hello)))
         try:
             async for message in link.outgoing():
                 yield message
@@ -267,10 +276,14 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             reader.cancel()
             link.close()
             self.orch.unregister(link)
+        if link.error is not None:
+            await _refuse(context, link.id, link.error)
 
-    async def _read(self, request_iterator: AsyncIterator[agent_pb2.AgentUp], link: RobotLink) -> None:
+    async def _read(self, request_iterator: AsyncIterator[agent_pb2.AgentUp | Unparsable], link: RobotLink,
+                    uplink: Uplink) -> None:
         try:
             async for up in request_iterator:
+                up = uplink.check(up)
                 kind = up.WhichOneof("msg")
                 if kind == "observation":
                     metrics.ACTIONS_BUFFERED.labels(robot=link.id).set(up.observation.actions_buffered)
@@ -279,10 +292,20 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
                     if up.report.kind == agent_pb2.AgentReport.CONTROL_STATS:
                         _control_stats(link.id, up.report.control)
                     link.deliver_report(up.report)
+        except UplinkError as e:
+            link.close(e)
         except (grpc.aio.AioRpcError, asyncio.CancelledError):
             pass
         finally:
             link.close()
+
+
+async def _refuse(context: grpc.aio.ServicerContext, robot: str, error: UplinkError) -> NoReturn:
+    """End the stream with INVALID_ARGUMENT naming what was wrong, counted and logged."""
+    metrics.LINK_REFUSED.labels(robot=robot, reason=error.reason).inc()
+    log.warning("agent link from %s (robot %r) refused: %s", context.peer(), robot, error)
+    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+    raise AssertionError("unreachable: context.abort raises")
 
 
 def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:
@@ -292,16 +315,6 @@ def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:
     histogram = metrics.CONTROL_PERIOD_SECONDS.labels(robot=robot)
     for period in stats.periods:
         histogram.observe(period)
-
-
-def _hello_problem(hello: agent_pb2.AgentHello) -> str:
-    if not hello.robot_id:
-        return "robot_id is empty"
-    if not re.fullmatch(r"[A-Za-z0-9_.\-]{1,64}", hello.robot_id):
-        return f"robot_id {hello.robot_id!r} must be 1-64 letters, digits, '_', '.' or '-'"
-    if hello.action_dim < 0 or hello.state_dim < 0:
-        return f"negative dimensions: state_dim {hello.state_dim}, action_dim {hello.action_dim}"
-    return ""
 
 
 def _task_id(robot: str) -> str:

@@ -228,7 +228,7 @@ class Session:
 
     async def _watch_link(self) -> None:
         await self.link.closed.wait()
-        raise _EpisodeOver("failed", "the robot disconnected")
+        raise _EpisodeOver("failed", "the robot disconnected" + (f": {self.link.error}" if self.link.error else ""))
 
     # ----------------------------------------------------------------------------------------------- System Three
     async def _critic_loop(self) -> None:

@@ -7,11 +7,13 @@ problem, so servers can answer INVALID_ARGUMENT with it. No pickle anywhere.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterable, Mapping
 
 import cv2
 import numpy as np
+from PIL import Image as PILImage
 
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 from trisystem.v1 import common_pb2 as pb
@@ -19,6 +21,9 @@ from trisystem.v1 import critic_pb2 as critic_pb
 from trisystem.verdict import Verdict
 
 ALLOWED_DTYPES = ("float32", "float64", "uint8", "int32", "int64")
+MAX_TENSOR_DIMS = 8
+# A frame larger than this is refused before it is decoded: a few bytes of JPEG header can claim gigapixels.
+MAX_FRAME_PIXELS = 4096 * 4096
 
 
 class CodecError(ValueError):
@@ -42,13 +47,15 @@ def tensor_from_proto(t: pb.Tensor, *, name: str = "tensor", shape: tuple[int | 
     if dtype is not None and t.dtype != dtype:
         raise CodecError(f"{name}: dtype {t.dtype} given, {dtype} expected")
     dims = tuple(int(d) for d in t.shape)
+    if len(dims) > MAX_TENSOR_DIMS:
+        raise CodecError(f"{name}: {len(dims)} dimensions, at most {MAX_TENSOR_DIMS}")
     if any(d < 0 for d in dims):
         raise CodecError(f"{name}: negative dimension in shape {dims}")
     if shape is not None and (len(dims) != len(shape)
                               or any(e is not None and e != d for e, d in zip(shape, dims, strict=True))):
         raise CodecError(f"{name}: shape {dims} given, {shape} expected")
     dt = np.dtype(t.dtype).newbyteorder("<")
-    expected = int(np.prod(dims, dtype=np.int64)) * dt.itemsize
+    expected = math.prod(dims) * dt.itemsize  # Python ints: a huge shape cannot wrap around to a small count
     if len(t.data) != expected:
         raise CodecError(f"{name}: {len(t.data)} bytes for shape {dims} of {t.dtype} ({expected} expected)")
     a = np.frombuffer(t.data, dtype=dt).reshape(dims).astype(t.dtype, copy=False)
@@ -75,8 +82,9 @@ def image_to_proto(camera: str, frame: np.ndarray, *, jpeg_quality: int | None =
     return pb.Image(camera=camera, jpeg=buf.tobytes())
 
 
-def image_from_proto(img: pb.Image) -> np.ndarray:
-    """Decode a frame to H x W x 3 uint8 RGB; truncated or corrupt data raises ``CodecError``."""
+def frame_size(img: pb.Image) -> tuple[int, int]:
+    """(height, width) of a frame from its raw dimensions or its JPEG header, without decoding any pixel;
+    ``CodecError`` for a frame that is malformed, not JPEG, or larger than ``MAX_FRAME_PIXELS``."""
     kind = img.WhichOneof("payload")
     if kind == "raw":
         r = img.raw
@@ -86,13 +94,32 @@ def image_from_proto(img: pb.Image) -> np.ndarray:
         if len(r.data) != expected:
             raise CodecError(f"camera {img.camera}: raw frame has {len(r.data)} bytes, {expected} expected "
                              f"for {r.height}x{r.width}x3 (truncated?)")
-        return np.frombuffer(r.data, dtype=np.uint8).reshape(r.height, r.width, 3)
+        return r.height, r.width
     if kind == "jpeg":
-        decoded = cv2.imdecode(np.frombuffer(img.jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if decoded is None:
-            raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt)")
-        return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+        try:
+            with PILImage.open(io.BytesIO(img.jpeg), formats=["JPEG"]) as header:  # parses the header only
+                width, height = header.size
+        except (OSError, ValueError, PILImage.DecompressionBombError) as e:
+            raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt): {e}") from None
+        if width * height > MAX_FRAME_PIXELS:
+            raise CodecError(f"camera {img.camera}: JPEG frame {height}x{width} exceeds {MAX_FRAME_PIXELS} pixels")
+        return height, width
     raise CodecError(f"camera {img.camera}: image has no payload")
+
+
+def image_from_proto(img: pb.Image, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode a frame to H x W x 3 uint8 RGB; truncated or corrupt data, or a (height, width) other than ``size``,
+    raises ``CodecError`` (the size is checked before any pixel is decoded)."""
+    height, width = frame_size(img)
+    if size is not None and (height, width) != size:
+        raise CodecError(f"camera {img.camera}: frame {height}x{width}, {size[0]}x{size[1]} expected")
+    if img.WhichOneof("payload") == "raw":
+        return np.frombuffer(img.raw.data, dtype=np.uint8).reshape(height, width, 3)
+    decoded = cv2.imdecode(np.frombuffer(img.jpeg, dtype=np.uint8),
+                           cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)  # frames as captured
+    if decoded is None or decoded.shape[:2] != (height, width):
+        raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt)")
+    return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
 
 
 def truth_to_proto(truth: PrivilegedTruth) -> pb.PrivilegedTruth:
@@ -118,6 +145,8 @@ def truth_from_proto(t: pb.PrivilegedTruth) -> PrivilegedTruth:
         if not (np.isfinite(o.position).all() and np.isfinite(o.quaternion).all()):
             raise CodecError(f"privileged object {o.name!r}: pose contains NaN or inf")
         objects.append(ObjectPose(o.name, tuple(o.position), tuple(o.quaternion)))  # type: ignore[arg-type]
+    if not math.isfinite(t.sim_time):
+        raise CodecError(f"privileged sim_time {t.sim_time} is not finite")
     return PrivilegedTruth(
         scenario=t.scenario,
         objects=tuple(objects),
@@ -161,24 +190,45 @@ def _raw_into(img: pb.Image, camera: str, frame: np.ndarray) -> None:
     img.raw.height, img.raw.width, img.raw.channels = h, w, c
 
 
-def observation_from_proto(msg: pb.Observation, *, cameras: Iterable[str] | None = None,
-                           state_dim: int = 14, image_size: int | None = None) -> RobotObservation:
-    """Decode and validate an observation: known cameras only, frame size, state shape and finiteness."""
+def check_observation(msg: pb.Observation, *, cameras: Iterable[str] | None = None, state_dim: int = 14,
+                      image_size: int | None = None) -> None:
+    """Validate an observation without decoding its frames (JPEG headers only): known cameras, each at most once,
+    well-formed frames (of ``image_size`` if given), a finite state of ``state_dim``, a well-formed privileged
+    block. ``CodecError`` names the first problem."""
+    _checked_sizes(msg, cameras, image_size)
+    _checked_state(msg, state_dim)
+    if msg.HasField("privileged"):
+        truth_from_proto(msg.privileged)
+
+
+def _checked_sizes(msg: pb.Observation, cameras: Iterable[str] | None,
+                   image_size: int | None) -> dict[str, tuple[int, int]]:
     known = tuple(cameras) if cameras is not None else None
-    images: dict[str, np.ndarray] = {}
+    sizes: dict[str, tuple[int, int]] = {}
     for img in msg.images:
         if known is not None and img.camera not in known:
             raise CodecError(f"unknown camera {img.camera!r}; expected one of {list(known)}")
-        if img.camera in images:
+        if img.camera in sizes:
             raise CodecError(f"camera {img.camera!r} appears twice")
-        frame = image_from_proto(img)
-        if image_size is not None and frame.shape[:2] != (image_size, image_size):
-            raise CodecError(f"camera {img.camera}: frame {frame.shape[0]}x{frame.shape[1]}, "
-                             f"{image_size}x{image_size} expected")
-        images[img.camera] = frame
+        size = frame_size(img)
+        if image_size is not None and size != (image_size, image_size):
+            raise CodecError(f"camera {img.camera}: frame {size[0]}x{size[1]}, {image_size}x{image_size} expected")
+        sizes[img.camera] = size
+    return sizes
+
+
+def _checked_state(msg: pb.Observation, state_dim: int) -> np.ndarray:
     if not msg.HasField("state"):
         raise CodecError("observation has no state")
-    state = tensor_from_proto(msg.state, name="state", shape=(state_dim,), dtype="float32")
+    return tensor_from_proto(msg.state, name="state", shape=(state_dim,), dtype="float32")
+
+
+def observation_from_proto(msg: pb.Observation, *, cameras: Iterable[str] | None = None,
+                           state_dim: int = 14, image_size: int | None = None) -> RobotObservation:
+    """Decode and validate an observation: known cameras only, frame size, state shape and finiteness."""
+    sizes = _checked_sizes(msg, cameras, image_size)  # every frame's size before any pixel is decoded
+    state = _checked_state(msg, state_dim)
+    images = {img.camera: image_from_proto(img, sizes[img.camera]) for img in msg.images}
     privileged = truth_from_proto(msg.privileged) if msg.HasField("privileged") else None
     return RobotObservation(images=images, state=state, privileged=privileged)
 

@@ -30,11 +30,10 @@ class BrainServicer(ModelServicer, brain_pb2_grpc.BrainServicer):
 
 SERVICE = ServiceDefinition(
     name="brain",
-    grpc_name=brain_pb2.DESCRIPTOR.services_by_name["Brain"].full_name,
+    descriptor=brain_pb2.DESCRIPTOR.services_by_name["Brain"],
     registry=BACKENDS,
     backend_type=BrainBackend,
     make_servicer=BrainServicer,
-    add_servicer=brain_pb2_grpc.add_BrainServicer_to_server,
     default_port=defaults.BRAIN_PORT,
     default_backend="oracle",
 )

@@ -128,11 +128,10 @@ def _checked_chunk(actions: np.ndarray, horizon: int, action_dim: int) -> np.nda
 
 SERVICE = ServiceDefinition(
     name="cerebellum",
-    grpc_name=cerebellum_pb2.DESCRIPTOR.services_by_name["Cerebellum"].full_name,
+    descriptor=cerebellum_pb2.DESCRIPTOR.services_by_name["Cerebellum"],
     registry=BACKENDS,
     backend_type=CerebellumBackend,
     make_servicer=CerebellumServicer,
-    add_servicer=cerebellum_pb2_grpc.add_CerebellumServicer_to_server,
     default_port=defaults.CEREBELLUM_PORT,
     default_backend="scripted",
 )

@@ -6,9 +6,10 @@ raised message limits, and a graceful stop. Blocking model calls run on one work
 event loop keeps answering health checks while a model computes. Each service (``services/<name>/server.py``)
 contributes a ``ServiceDefinition``: its gRPC servicer and its backend registry.
 
-Status codes: a request that cannot be served as sent (bad tensor, truncated image, unknown camera, NaN,
-unknown subtask, or a backend's ``ValueError``) gets INVALID_ARGUMENT naming the problem; a request before
-the backend is ready gets UNAVAILABLE; any other backend failure gets INTERNAL.
+Status codes: a request that cannot be served as sent (bytes that do not parse, bad tensor, truncated image, unknown
+camera, NaN, unknown subtask, or a backend's ``ValueError``) gets INVALID_ARGUMENT naming the problem; a request
+before the backend is ready gets UNAVAILABLE; any other backend failure gets INTERNAL. A message over
+``max_message_bytes`` is refused by gRPC itself with RESOURCE_EXHAUSTED, before any of this code runs.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ import importlib
 import logging
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, NoReturn, TypeVar
 
 import grpc
+from google.protobuf.descriptor import ServiceDescriptor
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -37,6 +39,7 @@ from trisystem.observation import RobotObservation
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
+from trisystem.wire import Unparsable, generic_handler
 
 log = logging.getLogger("trisystem.services")
 
@@ -72,13 +75,17 @@ class ServiceDefinition:
     """What one of the three services adds to the bootstrap."""
 
     name: str  # "brain", "cerebellum", "critic"
-    grpc_name: str  # full gRPC service name, e.g. "trisystem.v1.Brain"
+    descriptor: ServiceDescriptor  # the proto service, e.g. trisystem.v1.Brain
     registry: dict[str, str]  # backend name -> "module:Class"
     backend_type: type  # the service's backend interface (an ABC, so not type[Backend] for mypy)
-    make_servicer: Callable[[ModelServer], Any]
-    add_servicer: Callable[[Any, grpc.aio.Server], None]
+    make_servicer: Callable[[ModelServer], Any]  # an object with one coroutine method per RPC of ``descriptor``
     default_port: int
     default_backend: str
+
+    @property
+    def grpc_name(self) -> str:
+        """The full gRPC service name, e.g. "trisystem.v1.Brain"."""
+        return str(self.descriptor.full_name)
 
 
 def service_definition(name: str) -> ServiceDefinition:
@@ -183,7 +190,7 @@ class ModelServer:
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
         ])
         self.servicer = self.service.make_servicer(self)
-        self.service.add_servicer(self.servicer, server)
+        server.add_generic_rpc_handlers((self._handlers(),))
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         for name in (health.OVERALL_HEALTH, self.service.grpc_name):
             await self._health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -206,6 +213,19 @@ class ModelServer:
         self._server = server
         await server.start()
         self._load_task = asyncio.create_task(self._load(), name=f"{self.service.name}-load")
+
+    def _handlers(self) -> grpc.GenericRpcHandler:
+        """The servicer's RPCs; bytes that are not the request message get INVALID_ARGUMENT naming its type."""
+        return generic_handler(self.service.descriptor, {
+            m.name: self._guarded(m.name, getattr(self.servicer, m.name)) for m in self.service.descriptor.methods})
+
+    def _guarded(self, method: str, behaviour: Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]
+                 ) -> Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]:
+        async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            if isinstance(request, Unparsable):
+                await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, f"the request is {request.reason}")
+            return await behaviour(request, context)
+        return handle
 
     async def _load(self) -> None:
         t0 = time.monotonic()

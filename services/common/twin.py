@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import numpy as np
+
+from robot_agent.twin.tableware import OBJECTS
 from services.common.backend import Backend
 from trisystem import vocabulary
 from trisystem.observation import PrivilegedTruth, RobotObservation
@@ -33,12 +36,31 @@ class TwinBackend(Backend):
         return self._warmup_obs
 
 
+# Poses further than this from the world origin are not the twin's table (it spans about a metre).
+MAX_POSITION_M = 10.0
+UNIT_TOLERANCE = 1e-3
+
+
 def require_privileged(obs: RobotObservation, who: str) -> PrivilegedTruth:
-    """The observation's privileged truth; ``ValueError`` (INVALID_ARGUMENT) if it has none."""
-    if obs.privileged is None:
+    """The observation's privileged truth; ``ValueError`` (INVALID_ARGUMENT) if it has none, lacks one of the
+    twin's objects, or gives a position off the table's scale or a quaternion that is not a unit one."""
+    truth = obs.privileged
+    if truth is None:
         raise ValueError(f"observation has no privileged block; the {who} reads the twin's privileged truth "
                          "(only a simulated twin sends it)")
-    return obs.privileged
+    names = {o.name for o in truth.objects}
+    missing = [n for n in OBJECTS if n not in names]
+    if missing:
+        raise ValueError(f"privileged truth lacks objects {missing}; the {who} needs {list(OBJECTS)}")
+    for o in truth.objects:
+        if np.abs(o.position).max() > MAX_POSITION_M:
+            raise ValueError(f"privileged object {o.name!r}: position {o.position} is more than {MAX_POSITION_M} m "
+                             "from the origin")
+        norm = float(np.linalg.norm(o.quaternion))
+        if abs(norm - 1.0) > UNIT_TOLERANCE:
+            raise ValueError(f"privileged object {o.name!r}: quaternion {o.quaternion} has norm {norm:.6g}, "
+                             "a unit quaternion expected")
+    return truth
 
 
 def warmup_observation(scenario: str = "ordered", seed: int = 0) -> RobotObservation:

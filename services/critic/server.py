@@ -33,11 +33,10 @@ class CriticServicer(ModelServicer, critic_pb2_grpc.CriticServicer):
 
 SERVICE = ServiceDefinition(
     name="critic",
-    grpc_name=critic_pb2.DESCRIPTOR.services_by_name["Critic"].full_name,
+    descriptor=critic_pb2.DESCRIPTOR.services_by_name["Critic"],
     registry=BACKENDS,
     backend_type=CriticBackend,
     make_servicer=CriticServicer,
-    add_servicer=critic_pb2_grpc.add_CriticServicer_to_server,
     default_port=defaults.CRITIC_PORT,
     default_backend="oracle",
 )
