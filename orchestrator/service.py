@@ -34,7 +34,7 @@ from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, Un
 from orchestrator.uplink import Uplink, UplinkError, check_hello
 from trisystem import codec, defaults, vocabulary
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
-from trisystem.wire import Unparsable, generic_handler
+from trisystem.wire import Unparsable, generic_handler, status_details
 
 JPEG_QUALITY = 85
 
@@ -303,8 +303,8 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
 async def _refuse(context: grpc.aio.ServicerContext, robot: str, error: UplinkError) -> NoReturn:
     """End the stream with INVALID_ARGUMENT naming what was wrong, counted and logged."""
     metrics.LINK_REFUSED.labels(robot=robot, reason=error.reason).inc()
-    log.warning("agent link from %s (robot %r) refused: %s", context.peer(), robot, error)
-    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+    log.warning("agent link from %s (robot %r) refused: %s", context.peer(), robot, status_details(str(error)))
+    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, status_details(str(error)))
     raise AssertionError("unreachable: context.abort raises")
 
 

@@ -1,4 +1,5 @@
-"""gRPC handlers whose request parsing never raises, for every server of the runtime.
+"""gRPC plumbing every server of the runtime shares: handlers whose request parsing never raises, and status
+details of a size a peer accepts.
 
 The generated ``add_*Servicer_to_server`` functions parse requests with ``FromString``: bytes that are not the
 request message make grpc answer UNKNOWN ("Unexpected DecodeError") before the servicer runs, and on a stream the
@@ -17,6 +18,10 @@ from google.protobuf import message_factory
 from google.protobuf.descriptor import ServiceDescriptor
 from google.protobuf.message import DecodeError, Message
 
+# Status details travel in HTTP/2 trailers, which peers cap at a few KiB (grpc's default: 8 KiB of metadata). An
+# error that quotes a client's megabyte-long string would otherwise be lost, and the client would see another error.
+MAX_DETAILS_CHARS = 2000
+
 _HANDLER_FACTORIES = {
     (False, False): grpc.unary_unary_rpc_method_handler,
     (False, True): grpc.unary_stream_rpc_method_handler,
@@ -30,6 +35,13 @@ class Unparsable:
     """What a servicer receives in place of a request whose bytes do not parse; ``reason`` says so."""
 
     reason: str
+
+
+def status_details(text: str) -> str:
+    """``text`` cut to ``MAX_DETAILS_CHARS``, saying how much was cut."""
+    if len(text) <= MAX_DETAILS_CHARS:
+        return text
+    return f"{text[:MAX_DETAILS_CHARS]}... ({len(text) - MAX_DETAILS_CHARS} more characters)"
 
 
 def lenient_parser(message_class: type[Message]) -> Callable[[bytes], Message | Unparsable]:

@@ -35,6 +35,7 @@ IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
 IDLE_RISE = 0.012  # m per control step
 RIGHTING_DROP = 0.01  # m: a righted cup is released this high above the table
 PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
+LIMIT_SLACK = 0.1  # a measured state may overshoot a joint limit this much (rad; gripper opening) and still be planned
 MISS_CUP = 0.075  # missed-grasp shift for a cup (m): beyond the finger pads' half width plus the cup radius
 MISS_BOWL = 0.055  # missed-grasp shift for a bowl (m): outward, both fingers outside the lip
 
@@ -99,6 +100,7 @@ class ExpertPlanner:
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.dt = 1.0 / scene.CONTROL_HZ
         self.home = scene.HOME.copy()
+        self._lower, self._upper = scene.arm_limits(self.model)
 
     # ---- public API ----------------------------------------------------------------------------------------
     def plan_chunk(self, state: np.ndarray, truth: PrivilegedTruth, subtask: str, horizon: int = 50,
@@ -116,6 +118,10 @@ class ExpertPlanner:
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (14,) or not np.isfinite(state).all():
             raise ValueError(f"state must be a finite (14,) vector, got shape {state.shape}")
+        outside = np.flatnonzero((state < self._lower - LIMIT_SLACK) | (state > self._upper + LIMIT_SLACK))
+        if outside.size:
+            names = [scene.joint_names()[i] for i in outside]
+            raise ValueError(f"state outside the twin's joint limits at {names}: {state[outside].tolist()}")
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         horizon = int(horizon)

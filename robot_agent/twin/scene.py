@@ -70,7 +70,8 @@ class SceneConfig:
     image_size: int = 224
 
 
-def _arm_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+def arm_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the 14 state/action entries: each arm's joint ranges in ``model``, the gripper [0, 1]."""
     lower, upper = [], []
     for arm in ARMS:
         for j in ARM_JOINTS:
@@ -84,7 +85,7 @@ def _arm_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
 
 def robot_spec(model: mujoco.MjModel, image_size: int = 224) -> RobotSpec:
     """The robot description of the twin (limits from the model's joint ranges)."""
-    lower, upper = _arm_limits(model)
+    lower, upper = arm_limits(model)
     return RobotSpec(joint_names=joint_names(), lower=lower, upper=upper, home=HOME.copy(),
                      max_speed=MAX_SPEED.copy(), cameras=CAMERAS, image_size=image_size, control_hz=CONTROL_HZ)
 

@@ -22,7 +22,7 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NoReturn, TypeVar
+from typing import Any, TypeVar
 
 import grpc
 from google.protobuf.descriptor import ServiceDescriptor
@@ -39,7 +39,7 @@ from trisystem.observation import RobotObservation
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
-from trisystem.wire import Unparsable, generic_handler
+from trisystem.wire import Unparsable, generic_handler, status_details
 
 log = logging.getLogger("trisystem.services")
 
@@ -223,7 +223,8 @@ class ModelServer:
                  ) -> Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]:
         async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
             if isinstance(request, Unparsable):
-                await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, f"the request is {request.reason}")
+                return self._refuse(context, method, grpc.StatusCode.INVALID_ARGUMENT,
+                                    f"the request is {request.reason}")
             return await behaviour(request, context)
         return handle
 
@@ -277,12 +278,12 @@ class ModelServer:
         self._worker.shutdown(wait=False, cancel_futures=True)
         self.metrics.stop_http()
 
-    async def unary(self, context: grpc.aio.ServicerContext, method: str, work: Callable[[ModelClock], R]) -> R:
+    async def unary(self, context: grpc.aio.ServicerContext, method: str, work: Callable[[ModelClock], R]) -> R | None:
         """Run ``work(clock)`` (decode, model call inside ``with clock:``, encode) on the worker thread and map
-        its outcome to a status code, counting it and observing the model time."""
+        its outcome to a status code, counting it and observing the model time. On failure the status is set on
+        ``context`` and None returned, which the servicer returns as its answer."""
         if not self._ready:
-            await self._abort(context, method, grpc.StatusCode.UNAVAILABLE,
-                              f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)")
+            return self._refuse(context, method, grpc.StatusCode.UNAVAILABLE, self._not_ready())
         clock = ModelClock()
         remaining = context.time_remaining()
         deadline = None if remaining is None else time.monotonic() + remaining
@@ -290,38 +291,43 @@ class ModelServer:
             response = await asyncio.get_running_loop().run_in_executor(self._worker, _unless_expired, work, clock,
                                                                         deadline)
         except _Expired:
-            await self._abort(context, method, grpc.StatusCode.DEADLINE_EXCEEDED,
-                              "deadline passed while queued behind another model call")
+            return self._refuse(context, method, grpc.StatusCode.DEADLINE_EXCEEDED,
+                                "deadline passed while queued behind another model call")
         except ValueError as e:
-            await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            return self._refuse(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
         except BackendUnavailable as e:
-            await self._abort(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
+            return self._refuse(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
         except NoAnswer as e:
-            await self._abort(context, method, grpc.StatusCode.ABORTED, str(e))
+            return self._refuse(context, method, grpc.StatusCode.ABORTED, str(e))
         except asyncio.CancelledError:
             self.metrics.count(method, grpc.StatusCode.CANCELLED.name)
             raise
         except Exception as e:
             log.exception("%s.%s failed", self.service.name, method)
-            await self._abort(context, method, grpc.StatusCode.INTERNAL,
-                              f"{self.service.name} backend {self.backend_name} failed: {type(e).__name__}: {e}")
+            return self._refuse(context, method, grpc.StatusCode.INTERNAL,
+                                f"{self.service.name} backend {self.backend_name} failed: {type(e).__name__}: {e}")
         self.metrics.model_seconds.observe(clock.seconds)
         self.metrics.count(method, grpc.StatusCode.OK.name)
         return response
 
-    async def describe(self, context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
-        """The ``Describe`` answer: the backend's card, the server's version."""
+    async def describe(self, context: grpc.aio.ServicerContext) -> common_pb2.ModelCard | None:
+        """The ``Describe`` answer: the backend's card, the server's version (None with UNAVAILABLE set on
+        ``context`` before the backend is ready)."""
         if not self._ready:
-            await self._abort(context, "Describe", grpc.StatusCode.UNAVAILABLE,
-                              f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)")
+            return self._refuse(context, "Describe", grpc.StatusCode.UNAVAILABLE, self._not_ready())
         self.metrics.count("Describe", grpc.StatusCode.OK.name)
         return card_to_proto(self.service.name, self.card)
 
-    async def _abort(self, context: grpc.aio.ServicerContext, method: str, code: grpc.StatusCode,
-                     details: str) -> NoReturn:
+    def _not_ready(self) -> str:
+        return f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)"
+
+    def _refuse(self, context: grpc.aio.ServicerContext, method: str, code: grpc.StatusCode, details: str) -> None:
+        """Count the failure and set its status on ``context``; gRPC discards the (None) answer of a non-OK call.
+        Not ``context.abort``: its exception's traceback forms a reference cycle with the handler's frames, which
+        kept each refused request (megabytes of frames) alive until the next full garbage collection."""
         self.metrics.count(method, code.name)
-        await context.abort(code, details)
-        raise AssertionError("unreachable: context.abort raises")
+        context.set_code(code)
+        context.set_details(status_details(details))
 
 
 def host_port(host: str, port: int) -> str:

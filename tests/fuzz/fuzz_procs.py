@@ -1,0 +1,153 @@
+"""Real processes for the fuzz tests: a model server (``trisystem serve``) or an orchestrator, each in its own
+process on free loopback ports so that its health and its resident memory are its own.
+
+Every fuzz test runs ``FAST_CASES`` cases in the fast suite and ``SLOW_CASES`` under ``-m slow`` (the ``cases``
+parameter); the hypothesis settings keep no example database (nothing is written into the checkout).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import pytest
+from hypothesis import HealthCheck, settings
+
+from trisystem.launcher import free_ports, grpc_serving, http_json
+
+ROOT = Path(__file__).resolve().parents[2]
+FAST_CASES = 100
+SLOW_CASES = 1000
+CASES = [pytest.param(FAST_CASES, id="fast"), pytest.param(SLOW_CASES, id="slow", marks=pytest.mark.slow)]
+# Resident memory a server may gain over a fuzz test once warm. Below what one leaked request per case would cost
+# (a base request is ~450 KiB: 80 cases, ~35 MiB), above the noise of allocator arenas and gRPC's buffers.
+RSS_GROWTH_LIMIT_KIB = 16 * 1024
+# glibc raises its mmap threshold after freeing a large buffer and then keeps later frees of that size resident;
+# a fixed threshold makes RSS count what the server holds, not what glibc caches after a 12 MB frame.
+ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(1 << 20)}
+
+
+def fuzz_settings(cases: int) -> settings:
+    """Hypothesis settings of a fuzz test of ``cases`` cases: no deadline (loopback RPCs), no database."""
+    return settings(max_examples=cases, deadline=None, database=None, derandomize=False,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                           HealthCheck.large_base_example])
+
+
+@dataclass
+class Process:
+    """A child process of the test, with its log and a readiness probe."""
+
+    name: str
+    proc: subprocess.Popen[bytes]
+    log: Path
+    ready: Callable[[], bool]
+
+    def wait_ready(self, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not self.ready():
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with {self.proc.returncode}:\n{self.log_tail()}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.name} not ready after {timeout} s:\n{self.log_tail()}")
+            time.sleep(0.1)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def rss_kib(self) -> int:
+        """Resident set size of the process, KiB (from /proc)."""
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        raise RuntimeError(f"no VmRSS for pid {self.proc.pid}")
+
+    def log_tail(self, lines: int = 30) -> str:
+        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:]) if self.log.exists() else ""
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+def spawn(name: str, args: list[str], log_dir: Path, ready: Callable[[], bool], env: dict[str, str] | None = None
+          ) -> Process:
+    """``trisystem ARGS`` of this checkout as a child process, its output in ``log_dir/<name>.log``."""
+    log = log_dir / f"{name}.log"
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+                   "OMP_NUM_THREADS": "1", **(env or {})}
+    with log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "trisystem.cli", *args], cwd=ROOT, env=environment,
+                                stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    return Process(name, proc, log, ready)
+
+
+@dataclass
+class ModelServerProcess(Process):
+    """``trisystem serve`` on a free port."""
+
+    address: str = ""
+
+    def serving(self) -> bool:
+        return self.alive() and grpc_serving(self.address)
+
+    def channel(self) -> grpc.Channel:
+        return grpc.insecure_channel(self.address, options=[("grpc.max_receive_message_length", 64 << 20)])
+
+
+@dataclass
+class OrchestratorProcess(Process):
+    """``trisystem orchestrator`` on free ports; its model-server addresses lead nowhere (no task runs)."""
+
+    link_address: str = ""
+    http_url: str = ""
+
+    def healthy(self) -> bool:
+        return self.alive() and http_json("GET", f"{self.http_url}/api/health", timeout=2.0)[0] == 200
+
+
+def start_model_server(service: str, backend: str, log_dir: Path, options: tuple[str, ...] = ()
+                       ) -> ModelServerProcess:
+    """A model server process, SERVING once this returns."""
+    port, = free_ports(1, with_metrics=1)
+    address = f"127.0.0.1:{port}"
+    args = ["serve", service, "--backend", backend, "--port", str(port), "--log-level", "WARNING"]
+    for option in options:
+        args += ["--option", option]
+    base = spawn(f"{service}-{backend}", args, log_dir, lambda: grpc_serving(address), env=ALLOCATOR_ENV)
+    server = ModelServerProcess(base.name, base.proc, base.log, base.ready, address=address)
+    try:
+        server.wait_ready()
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+def start_orchestrator(log_dir: Path) -> OrchestratorProcess:
+    """An orchestrator process whose HTTP health answers once this returns."""
+    nowhere, http, link = free_ports(3)
+    url = f"http://127.0.0.1:{http}"
+    args = ["orchestrator", "--http-port", str(http), "--link-port", str(link), "--log-level", "warning",
+            *[a for s in ("brain", "cerebellum", "critic") for a in (f"--{s}", f"127.0.0.1:{nowhere}")]]
+    base = spawn("orchestrator", args, log_dir, lambda: http_json("GET", f"{url}/api/health", timeout=1.0)[0] == 200,
+                 env={"TRISYSTEM_TOKEN": "fuzz-token", "TRISYSTEM_HOME": str(log_dir), **ALLOCATOR_ENV})
+    orch = OrchestratorProcess(base.name, base.proc, base.log, base.ready, link_address=f"127.0.0.1:{link}",
+                               http_url=url)
+    try:
+        orch.wait_ready()
+    except BaseException:
+        orch.stop()
+        raise
+    return orch
