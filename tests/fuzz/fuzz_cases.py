@@ -41,8 +41,8 @@ NON_FINITE = [math.nan, math.inf, -math.inf]
 
 @dataclass(frozen=True)
 class Contract:
-    """What a server's ``Describe`` promises: the cameras it reads and their size, the state size, whether it
-    reads the twin's privileged truth (then it needs every object and sane poses)."""
+    """What a server's ``Describe`` promises: the cameras it reads and their size (0: any size), the state size,
+    whether it reads the twin's privileged truth (then it needs every object and sane poses)."""
 
     cameras: tuple[str, ...]
     image_size: int
@@ -73,9 +73,6 @@ class Case:
 
     def __repr__(self) -> str:
         return f"Case({len(self.payload)} bytes, faults={[f.what for f in self.faults]})"
-
-    def _repr_pretty_(self, printer: object, cycle: bool) -> None:
-        printer.text(repr(self))  # type: ignore[attr-defined]
 
 
 def expect(case: Case, code: grpc.StatusCode, details: str) -> None:
@@ -127,8 +124,10 @@ def _raw(img: common_pb2.Image, frame: np.ndarray) -> None:
 # ---- mutations -------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Mutation:
-    """A change to a request, drawn at most once per case; ``order`` runs removals before additions before edits
-    before rewrites, so that no later mutation undoes an earlier one's fault (by removing what it broke)."""
+    """A change to a request, drawn at most once per case; ``order`` runs removals, then additions, then changes
+    that overwrite a value without a certain fault, then edits, then rewrites, so that no later mutation undoes an
+    earlier one's fault (by removing or overwriting what it broke). Every edit that replaces a frame is itself a
+    certain fault."""
 
     name: str
     order: int
@@ -241,7 +240,7 @@ def frame_size(draw: Draw, request: Message, c: Contract) -> Fault | None:
         _raw(img, frame)
     else:
         img.jpeg = jpeg(frame)
-    return Fault(f"{img.camera} {h}x{w}", (img.camera,))
+    return Fault(f"{img.camera} {h}x{w}", (img.camera,)) if c.image_size else None
 
 
 def jpeg_garbage(draw: Draw, request: Message, c: Contract) -> Fault | None:
@@ -256,7 +255,7 @@ def jpeg_truncated(draw: Draw, request: Message, c: Contract) -> Fault | None:
     img = _pick_image(draw, request)
     if img is None:
         return None
-    data = jpeg(np.full((c.image_size, c.image_size, 3), 99, np.uint8))
+    data = jpeg(np.full((c.image_size or 224, c.image_size or 224, 3), 99, np.uint8))
     img.jpeg = data[:draw(st.integers(0, len(data) - 1))]
     return Fault(f"{img.camera} truncated JPEG", (img.camera,), certain=False)  # a partial scan still decodes
 
@@ -272,8 +271,9 @@ def jpeg_bomb(draw: Draw, request: Message, c: Contract) -> Fault | None:
 
 def jpeg_valid(draw: Draw, request: Message, c: Contract) -> None:
     for img in request.observation.images:
-        if img.WhichOneof("payload") == "raw" and (img.raw.height, img.raw.width) == (c.image_size,) * 2:
-            img.jpeg = jpeg(np.frombuffer(img.raw.data, np.uint8).reshape(c.image_size, c.image_size, 3))
+        r = img.raw
+        if img.WhichOneof("payload") == "raw" and r.channels == 3 and len(r.data) == r.height * r.width * 3 > 0:
+            img.jpeg = jpeg(np.frombuffer(r.data, np.uint8).reshape(r.height, r.width, 3))
     return None
 
 
@@ -290,7 +290,7 @@ def huge_frame(draw: Draw, request: Message, c: Contract) -> Fault | None:
     if img is None:
         return None
     _raw(img, np.zeros((2000, 2000, 3), np.uint8))  # 12 MB, under the message limit
-    return Fault(f"{img.camera} 2000x2000", (img.camera,))
+    return Fault(f"{img.camera} 2000x2000", (img.camera,)) if c.image_size else None
 
 
 def oversized(draw: Draw, request: Message, c: Contract) -> Fault:
@@ -396,21 +396,19 @@ def odd_identity(draw: Draw, request: Message, c: Contract) -> None:
 
 
 OBSERVATION_MUTATIONS = [
-    Mutation("privileged_missing", 0, privileged_missing),
-    Mutation("privileged_drop_object", 0, privileged_drop_object),
-    Mutation("drop_camera", 0, drop_camera),
-    Mutation("unknown_camera", 1, unknown_camera),
-    Mutation("duplicate_camera", 1, duplicate_camera),
-    Mutation("privileged_extra_object", 1, privileged_extra_object),
-    Mutation("jpeg_valid", 2, jpeg_valid),
-    Mutation("state_extreme", 2, state_extreme),  # before state_non_finite, which must not be overwritten
+    *(Mutation(f.__name__, 0, f) for f in (privileged_missing, privileged_drop_object, drop_camera)),
+    *(Mutation(f.__name__, 1, f) for f in (unknown_camera, duplicate_camera, privileged_extra_object)),
+    # uncertain or benign changes that overwrite a value: before the edits whose faults they would erase
+    *(Mutation(f.__name__, 2, f) for f in (jpeg_valid, state_extreme, jpeg_truncated, privileged_far,
+                                           privileged_quaternion, privileged_text)),
     *(Mutation(f.__name__, 3, f) for f in (
-        state_dtype, state_shape, state_non_finite, raw_dims, raw_bytes, frame_size, jpeg_garbage,
-        jpeg_truncated, jpeg_bomb, no_payload, huge_frame, privileged_non_finite, privileged_far,
-        privileged_quaternion, privileged_text, privileged_sim_time, odd_identity)),
-    # these rewrite what the edits above read (a state's bytes, an object's pose, the robot id): they come last
-    *(Mutation(f.__name__, 4, f) for f in (state_bytes, state_missing, privileged_lengths, oversized)),
+        state_dtype, state_shape, state_non_finite, raw_dims, raw_bytes, frame_size, jpeg_garbage, jpeg_bomb,
+        no_payload, huge_frame, privileged_non_finite, privileged_sim_time)),
+    # these rewrite what the edits above read (a state's bytes, an object's pose): they come last
+    *(Mutation(f.__name__, 4, f) for f in (state_bytes, state_missing, privileged_lengths)),
 ]
+# What only a model server must shrug off: an observation's identity and counters are the orchestrator's business.
+SERVER_MUTATIONS = [Mutation("odd_identity", 3, odd_identity), Mutation("oversized", 4, oversized)]
 
 
 def text_field(field: str, allowed: Sequence[str], order: int = 3) -> Mutation:

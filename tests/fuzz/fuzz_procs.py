@@ -8,6 +8,7 @@ parameter); the hypothesis settings keep no example database (nothing is written
 from __future__ import annotations
 
 import os
+import secrets
 import subprocess
 import sys
 import time
@@ -142,7 +143,7 @@ def start_orchestrator(log_dir: Path) -> OrchestratorProcess:
     args = ["orchestrator", "--http-port", str(http), "--link-port", str(link), "--log-level", "warning",
             *[a for s in ("brain", "cerebellum", "critic") for a in (f"--{s}", f"127.0.0.1:{nowhere}")]]
     base = spawn("orchestrator", args, log_dir, lambda: http_json("GET", f"{url}/api/health", timeout=1.0)[0] == 200,
-                 env={"TRISYSTEM_TOKEN": "fuzz-token", "TRISYSTEM_HOME": str(log_dir), **ALLOCATOR_ENV})
+                 env={"TRISYSTEM_TOKEN": secrets.token_urlsafe(24), "TRISYSTEM_HOME": str(log_dir), **ALLOCATOR_ENV})
     orch = OrchestratorProcess(base.name, base.proc, base.log, base.ready, link_address=f"127.0.0.1:{link}",
                                http_url=url)
     try:

@@ -12,6 +12,7 @@ import grpc
 import pytest
 from fuzz_cases import (
     OBSERVATION_MUTATIONS,
+    SERVER_MUTATIONS,
     Case,
     Contract,
     Draw,
@@ -24,7 +25,7 @@ from fuzz_cases import (
     requests,
     text_field,
 )
-from fuzz_procs import CASES, RSS_GROWTH_LIMIT_KIB, ModelServerProcess, fuzz_settings
+from fuzz_procs import CASES, ROOT, RSS_GROWTH_LIMIT_KIB, ModelServerProcess, fuzz_settings
 from google.protobuf.message import Message
 from hypothesis import given
 from hypothesis import strategies as st
@@ -130,19 +131,19 @@ def evaluate_request(obs: common_pb2.Observation) -> critic_pb2.EvaluateRequest:
 
 def brain_cases(obs: common_pb2.Observation, contract: Contract) -> st.SearchStrategy[Case]:
     # the oracle Brain serves its task's instruction only
-    return requests(plan_request(obs), contract, [*OBSERVATION_MUTATIONS, no_observation(),
+    return requests(plan_request(obs), contract, [*OBSERVATION_MUTATIONS, *SERVER_MUTATIONS, no_observation(),
                                                   text_field("instruction", [VOCAB.instruction]),
                                                   text_field("memory", ["", *memory_strings(VOCAB)])])
 
 
 def act_cases(obs: common_pb2.Observation, contract: Contract) -> st.SearchStrategy[Case]:
-    return requests(act_request(obs), contract, [*OBSERVATION_MUTATIONS, no_observation(),
+    return requests(act_request(obs), contract, [*OBSERVATION_MUTATIONS, *SERVER_MUTATIONS, no_observation(),
                                                  text_field("subtask", [*SUBTASKS, VOCAB.instruction]),
                                                  Mutation("horizon", 3, horizon), Mutation("epoch", 3, epoch)])
 
 
 def evaluate_cases(obs: common_pb2.Observation, contract: Contract) -> st.SearchStrategy[Case]:
-    return requests(evaluate_request(obs), contract, [*OBSERVATION_MUTATIONS, no_observation(),
+    return requests(evaluate_request(obs), contract, [*OBSERVATION_MUTATIONS, *SERVER_MUTATIONS, no_observation(),
                                                       text_field("subtask", SUBTASKS)])
 
 
@@ -173,3 +174,17 @@ def test_unparsable_bytes_to_every_rpc(brain, cerebellum, critic, twin_observati
             (critic, "Critic", "Evaluate", evaluate_request(twin_observation))):
         fuzz_raw(server, [(f"/trisystem.v1.{service}/{method}", request.SerializeToString()),
                           (f"/trisystem.v1.{service}/Describe", describe_bytes)], cases)
+
+
+@pytest.fixture(scope="module")
+def flow(server_factory) -> ModelServerProcess:
+    """The learned Cerebellum on the committed development checkpoint: it reads the three cameras at 224²."""
+    return server_factory("cerebellum", "flow", f"checkpoint={ROOT / 'models' / 'cerebellum' / 'flow-dev'}")
+
+
+# The flow server takes ~15-20 s to load torch and warm up on these 2 cores: in the slow suite only.
+@pytest.mark.parametrize("cases", [c for c in CASES if c.id == "slow"])
+def test_act_flow(flow, twin_observation, cases: int) -> None:
+    contract = Contract.of(describe(flow, cerebellum_pb2_grpc.CerebellumStub))
+    assert contract.cameras and not contract.reads_privileged
+    fuzz(flow, "/trisystem.v1.Cerebellum/Act", act_cases(twin_observation, contract), cases)
