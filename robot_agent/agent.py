@@ -5,15 +5,17 @@
 - the **capture** thread observes the robot right after an actuation, at most at ``capture_hz`` and only once the
   previous observation is on the wire, and offers it to the link's latest-only mailbox;
 - the **execute** loop runs at the control rate on absolute deadlines (SCHED_FIFO where allowed), pops one action
-  from the epoch-aware buffer, clamps it and applies it. It never waits on a camera, the network or a model: with
-  nothing to execute (empty buffer, link lost, a rejected chunk) it holds the last command.
+  from the epoch-aware buffer, clamps it and applies it (``robot_agent.guard``). It never waits on a camera, the
+  network or a model: with nothing to execute (empty buffer, link lost, a rejected chunk) it holds the last command.
 
 A chunk replaces what is buffered and starts at the action aligned with "now" (the actions executed since the
 observation it answers was captured are skipped), so a chunk requested while the buffer runs low continues the
 motion instead of rewinding it.
 
 Every tick is logged with the epoch of the action it executed (in memory, and as JSON lines when configured); the
-execute loop's measured periods and overruns go to the orchestrator as ``CONTROL_STATS`` reports.
+execute loop's measured periods and overruns go to the orchestrator as ``CONTROL_STATS`` reports, and every
+refused chunk and limited action is counted on the agent's metrics (``robot_agent.metrics``, served on
+``metrics_port`` when set).
 """
 
 from __future__ import annotations
@@ -32,10 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_agent.buffer import ActionBuffer
+from robot_agent.guard import ActionGuard
 from robot_agent.link import AgentLinkClient, LinkConfig
+from robot_agent.metrics import AgentMetrics
 from robot_agent.robot import Robot
-from robot_agent.safety import ActionRejected, SafetyFilter
+from robot_agent.safety import ActionRejected
 from trisystem import codec, defaults
 from trisystem.v1 import agent_pb2
 
@@ -57,6 +60,8 @@ class AgentConfig:
     jpeg_quality: int | None = None  # None: raw frames (docs/architecture.md, "Data flow"); set for links between hosts
     log_path: Path | None = None  # JSON lines of every tick, for tests and offline checks
     log_capacity: int = 500_000  # ticks kept in memory (≈7 h at 20 Hz)
+    metrics_host: str = "127.0.0.1"
+    metrics_port: int | None = None  # serve /metrics here (0 picks a free port); None: not served
     # Scheduling of the execute loop: SCHED_FIFO at this priority where the OS allows it (None: leave it), and a
     # shorter GIL switch interval so the loop waits less behind frame encoding. ``capture_nice`` > 0 lowers the
     # capture thread instead; off by default because a robot that holds a lock while it reads its cameras (the
@@ -192,8 +197,11 @@ class Agent:
         self.config = config or AgentConfig()
         spec = robot.spec
         self.period = 1.0 / (self.config.control_hz or spec.control_hz)
-        self.safety = SafetyFilter(spec, dt=self.period)
-        self.buffer = ActionBuffer()
+        self.metrics = AgentMetrics(self.config.robot_id)
+        self.metrics_port: int | None = None
+        self.guard = ActionGuard(spec, self.period, self.metrics)
+        self.safety = self.guard.safety
+        self.buffer = self.guard.buffer
         self.log = ActionLog(self.config.log_capacity, self.config.log_path)
         self.stats = LoopStats()
         self.rejected = 0
@@ -226,6 +234,8 @@ class Agent:
         """Start the execute loop, the capture thread and the link."""
         if self.config.gil_switch_interval_s is not None:
             sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; the agent owns its process
+        if self.config.metrics_port is not None:
+            self.metrics_port = self.metrics.start_http(self.config.metrics_host, self.config.metrics_port)
         for target, name in ((self._execute_loop, "agent-execute"), (self._capture_loop, "agent-capture")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -239,6 +249,7 @@ class Agent:
         for t in self._threads:
             t.join(timeout)
         self.log.close()
+        self.metrics.stop_http()
 
     def request_stop(self) -> None:
         """Ask ``wait()`` to return (safe from a signal handler); call ``stop()`` afterwards."""
@@ -281,20 +292,16 @@ class Agent:
             log.info("stop from orchestrator (%s): holding", down.stop.reason)
 
     def _on_chunk(self, chunk) -> None:
+        with self._seq_lock:
+            at_capture = self._exec_at_seq.get(chunk.observation_seq)
+            skip = self._executed_total - at_capture if at_capture is not None else 0
         try:
-            actions = codec.tensor_from_proto(chunk.actions, name="action chunk", finite=False)
-            actions = self.safety.validate_chunk(actions).astype(np.float32)
-        except (codec.CodecError, ActionRejected) as e:
-            self.buffer.clear()  # a plan that produced garbage is not trusted further: hold
+            admission = self.guard.admit(chunk, skip)
+        except ActionRejected as e:  # the guard cleared the buffer: the robot holds
             self.rejected += 1
             log.warning("rejected chunk of epoch %d: %s", chunk.epoch, e)
             self.link.send_report(Report(kind=Report.ACTION_REJECTED, detail=str(e), epoch=chunk.epoch))
             return
-        with self._seq_lock:
-            at_capture = self._exec_at_seq.get(chunk.observation_seq)
-            skip = self._executed_total - at_capture if at_capture is not None else 0
-        admission = self.buffer.put_chunk(actions, epoch=chunk.epoch, observation_seq=chunk.observation_seq,
-                                          skip=skip)
         self.chunks.append(ChunkRecord(time.monotonic(), int(chunk.epoch), int(chunk.observation_seq), skip,
                                        admission.accepted, admission.reason))
         if not admission.accepted:
@@ -383,8 +390,14 @@ class Agent:
             if adopt is None:
                 return True  # the robot's state is not known yet: command nothing
             self._command, self._adopt, self._state_wanted_after = adopt, None, None
-        item = self.buffer.pop()
-        if item is None:
+        try:
+            step = self.guard.next_command(self._command)
+        except ActionRejected as e:  # the chunk was validated on arrival; this guards against robot-side changes
+            self.rejected += 1
+            self.link.send_report(Report(kind=Report.ACTION_REJECTED, detail=str(e), epoch=self._last_epoch))
+            self._apply(self._command)
+            return True
+        if step is None:
             self._apply(self._command)
             if self._was_executing:
                 self._was_executing = False
@@ -392,14 +405,7 @@ class Agent:
             self.log.append(TickRecord(tick, wake, True, self._last_epoch, -1, -1, tuple(map(float, self._command)),
                                        False))
             return True
-        try:
-            clamped = self.safety.clamp(item.action, self._command)
-        except ActionRejected as e:  # the chunk was validated on arrival; this guards against robot-side changes
-            self.buffer.clear()
-            self.rejected += 1
-            self.link.send_report(Report(kind=Report.ACTION_REJECTED, detail=str(e), epoch=item.epoch))
-            self._apply(self._command)
-            return True
+        item, clamped = step
         self._command = clamped.command
         self._apply(self._command)
         self._last_epoch = item.epoch

@@ -34,6 +34,7 @@ class Admission:
     accepted: bool
     reason: str = ""  # why a chunk was refused
     queued: int = 0  # actions of the chunk now buffered
+    kind: str = ""  # the refusal as a metric label: "stale_epoch", "out_of_order" or "elapsed"
 
 
 class ActionBuffer:
@@ -79,12 +80,13 @@ class ActionBuffer:
             raise ValueError(f"skip must be >= 0, got {skip}")
         with self._lock:
             if epoch < self._floor:
-                return Admission(False, f"stale epoch {epoch} < {self._floor}")
+                return Admission(False, f"stale epoch {epoch} < {self._floor}", kind="stale_epoch")
             if epoch == self._chunk_epoch and self._chunk is not None and observation_seq < self._chunk_seq:
                 return Admission(False, f"answers observation {observation_seq}, older than the buffered chunk's "
-                                        f"{self._chunk_seq}")
+                                        f"{self._chunk_seq}", kind="out_of_order")
             if skip >= len(actions):
-                return Admission(False, f"nothing left after skipping {skip} of {len(actions)} actions")
+                return Admission(False, f"nothing left after skipping {skip} of {len(actions)} actions",
+                                 kind="elapsed")
             self._floor = int(epoch)
             self._chunk = actions
             self._chunk_epoch = int(epoch)

@@ -39,6 +39,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--jpeg-quality", type=int, default=None,
                         help="send JPEG frames of this quality instead of raw (for links between hosts)")
     parser.add_argument("--log", type=Path, default=None, help="write every executed tick as JSON lines here")
+    parser.add_argument("--metrics-port", type=int, default=None,
+                        help="serve the agent's Prometheus /metrics (refused chunks, limited actions) on this port")
+    parser.add_argument("--metrics-host", default="127.0.0.1", help="address of the /metrics endpoint")
     parser.add_argument("-v", "--verbose", action="store_true")
     parser.set_defaults(func=_run)
 
@@ -48,7 +51,8 @@ def _run(args: argparse.Namespace) -> int:
                         format="%(asctime)s agent %(levelname)s %(message)s")
     robot = make_robot(args.robot)
     config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=LinkConfig(target=args.orchestrator),
-                         capture_hz=args.capture_hz, jpeg_quality=args.jpeg_quality, log_path=args.log)
+                         capture_hz=args.capture_hz, jpeg_quality=args.jpeg_quality, log_path=args.log,
+                         metrics_host=args.metrics_host, metrics_port=args.metrics_port)
     agent = Agent(robot, config)
 
     def _shutdown(signum: int, frame: object) -> None:

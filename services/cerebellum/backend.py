@@ -15,6 +15,7 @@ BACKENDS: dict[str, str] = {
     "scripted": "services.cerebellum.scripted:ScriptedCerebellum",
     "flow": "services.cerebellum.flow.backend:FlowCerebellum",
     "openpi": "services.cerebellum.openpi:OpenpiCerebellum",
+    "faulty": "services.cerebellum.faulty:FaultyCerebellum",  # a test double that behaves like a broken model
 }
 
 DEFAULT_HORIZON = 50

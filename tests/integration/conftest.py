@@ -79,25 +79,33 @@ class Episode:
 
 
 @contextmanager
-def running_stack(home: Path, critic_backend: str | None, orchestrator_args: tuple[str, ...] = ()) -> Iterator[Runtime]:
+def running_stack(home: Path, critic_backend: str | None, orchestrator_args: tuple[str, ...] = (), *,
+                  cerebellum: tuple[str, tuple[str, ...]] | None = None, render: bool = True,
+                  agent_metrics: bool = False) -> Iterator[Runtime]:
     """The stack with ``critic_backend`` (None: the launcher's default, the learned Critic when committed) and an
-    in-process agent on the twin; ``orchestrator_args``: extra ``trisystem orchestrator`` options."""
+    in-process agent on the twin; ``orchestrator_args``: extra ``trisystem orchestrator`` options; ``cerebellum``:
+    a backend and its ``key=value`` options instead of the default; ``render``: the twin renders its cameras (the
+    oracle and scripted backends read none); ``agent_metrics``: the agent serves /metrics on a free port."""
     from robot_agent.agent import Agent, AgentConfig
-    from robot_agent.cli import make_robot
     from robot_agent.link import LinkConfig
+    from robot_agent.twin.env import TwinConfig
+    from robot_agent.twin.robot import TwinRobot
 
-    brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
-    config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
-                         critic_port=critic, critic_backend=critic_backend, robot_id=ROBOT_ID, with_agent=False,
-                         home=home, health_timeout_s=120, orchestrator_args=orchestrator_args)
+    brain, cerebellum_port, critic, http, link = free_ports(5, with_metrics=3)
+    backend, options = cerebellum if cerebellum is not None else (None, ())
+    config = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum_port,
+                         critic_port=critic, critic_backend=critic_backend, cerebellum_backend=backend,
+                         cerebellum_options=options, robot_id=ROBOT_ID, with_agent=False, home=home,
+                         health_timeout_s=120, orchestrator_args=orchestrator_args)
     token = secrets.token_urlsafe(24)
     stack = Stack(config, token)
     stack.start()
     robot = agent = None
     try:
         stack.wait_ready()
-        robot = make_robot("twin")
-        agent = Agent(robot, AgentConfig(robot_id=ROBOT_ID, link=LinkConfig(target=f"{config.host}:{link}")))
+        robot = TwinRobot(TwinConfig(render=render))
+        agent = Agent(robot, AgentConfig(robot_id=ROBOT_ID, link=LinkConfig(target=f"{config.host}:{link}"),
+                                         metrics_port=0 if agent_metrics else None))
         agent.start()
         deadline = time.monotonic() + 60
         while not robot_connected(config):
