@@ -18,7 +18,7 @@ import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import grpc
 import grpc.aio
@@ -265,7 +265,8 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
                 raise UplinkError("no_hello", "the first message on AgentLink must be a hello")
             check_hello(first.hello)
         except UplinkError as e:
-            await _refuse(context, "", e)
+            _refuse(context, "", e)
+            return
         link = RobotLink(first.hello, peer=context.peer())
         self.orch.register(link)
         reader = asyncio.create_task(self._read(request_iterator, link, Uplink(first.hello)))
@@ -277,7 +278,7 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             link.close()
             self.orch.unregister(link)
         if link.error is not None:
-            await _refuse(context, link.id, link.error)
+            _refuse(context, link.id, link.error)
 
     async def _read(self, request_iterator: AsyncIterator[agent_pb2.AgentUp | Unparsable], link: RobotLink,
                     uplink: Uplink) -> None:
@@ -293,19 +294,21 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
                         _control_stats(link.id, up.report.control)
                     link.deliver_report(up.report)
         except UplinkError as e:
-            link.close(e)
+            link.close(e.with_traceback(None))  # kept on the link: its traceback would hold this frame and the message
         except (grpc.aio.AioRpcError, asyncio.CancelledError):
             pass
         finally:
             link.close()
 
 
-async def _refuse(context: grpc.aio.ServicerContext, robot: str, error: UplinkError) -> NoReturn:
-    """End the stream with INVALID_ARGUMENT naming what was wrong, counted and logged."""
+def _refuse(context: grpc.aio.ServicerContext, robot: str, error: UplinkError) -> None:
+    """Make the stream end with INVALID_ARGUMENT naming what was wrong, counted and logged. The status is set, not
+    raised with ``context.abort``: that exception's traceback cycle kept the refused messages alive until a full
+    garbage collection."""
     metrics.LINK_REFUSED.labels(robot=robot, reason=error.reason).inc()
     log.warning("agent link from %s (robot %r) refused: %s", context.peer(), robot, status_details(str(error)))
-    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, status_details(str(error)))
-    raise AssertionError("unreachable: context.abort raises")
+    context.set_code(grpc.StatusCode.INVALID_ARGUMENT)
+    context.set_details(status_details(str(error)))
 
 
 def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:

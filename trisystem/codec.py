@@ -99,6 +99,9 @@ def frame_size(img: pb.Image) -> tuple[int, int]:
         try:
             with PILImage.open(io.BytesIO(img.jpeg), formats=["JPEG"]) as header:  # parses the header only
                 width, height = header.size
+        except PILImage.UnidentifiedImageError:
+            raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt): no JPEG "
+                             "header") from None
         except (OSError, ValueError, PILImage.DecompressionBombError) as e:
             raise CodecError(f"camera {img.camera}: JPEG data does not decode (truncated or corrupt): {e}") from None
         if width * height > MAX_FRAME_PIXELS:

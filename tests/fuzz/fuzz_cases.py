@@ -20,7 +20,6 @@ from google.protobuf.message import Message
 from hypothesis import strategies as st
 
 from robot_agent.twin.tableware import OBJECTS
-from trisystem import codec
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 
@@ -48,10 +47,12 @@ class Contract:
     image_size: int
     state_dim: int
     reads_privileged: bool
+    horizon: int = 0  # the Cerebellum's default chunk length H
 
     @classmethod
     def of(cls, card: common_pb2.ModelCard) -> Contract:
-        return cls(tuple(card.cameras), int(card.image_height), int(card.state_dim), bool(card.reads_privileged))
+        return cls(tuple(card.cameras), int(card.image_height), int(card.state_dim), bool(card.reads_privileged),
+                   int(card.horizon))
 
 
 @dataclass(frozen=True)
@@ -445,9 +446,9 @@ def requests(base: Message, contract: Contract, mutations: Sequence[Mutation]) -
     return build()
 
 
-def raw_payloads(valid: bytes) -> st.SearchStrategy[bytes]:
+def raw_payloads(valid: bytes) -> st.SearchStrategy[Case]:
     """Bytes that are mostly not a request: random, or a valid request truncated, with a flipped byte, or with
-    junk appended."""
+    junk appended (no faults listed: a correct server answers OK or INVALID_ARGUMENT)."""
     n = len(valid)
     return st.one_of(
         st.binary(max_size=4096),
@@ -455,9 +456,4 @@ def raw_payloads(valid: bytes) -> st.SearchStrategy[bytes]:
         st.tuples(st.integers(0, max(0, n - 1)), st.integers(1, 255)).map(
             lambda t: valid[:t[0]] + bytes([valid[t[0]] ^ t[1]]) + valid[t[0] + 1:] if n else b""),
         st.binary(min_size=1, max_size=64).map(lambda junk: valid + junk),
-    )
-
-
-def frames_from(images: dict[str, np.ndarray]) -> list[common_pb2.Image]:
-    """Raw ``Image`` messages of ``images``."""
-    return [codec.image_to_proto(camera, frame) for camera, frame in images.items()]
+    ).map(lambda payload: Case(payload, []))

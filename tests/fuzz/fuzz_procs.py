@@ -101,7 +101,8 @@ class ModelServerProcess(Process):
     address: str = ""
 
     def serving(self) -> bool:
-        return self.alive() and grpc_serving(self.address)
+        """Alive and SERVING (a generous timeout: on two busy cores a health check may queue for a while)."""
+        return self.alive() and grpc_serving(self.address, timeout=5.0)
 
     def channel(self) -> grpc.Channel:
         return grpc.insecure_channel(self.address, options=[("grpc.max_receive_message_length", 64 << 20)])
@@ -115,7 +116,7 @@ class OrchestratorProcess(Process):
     http_url: str = ""
 
     def healthy(self) -> bool:
-        return self.alive() and http_json("GET", f"{self.http_url}/api/health", timeout=2.0)[0] == 200
+        return self.alive() and http_json("GET", f"{self.http_url}/api/health", timeout=5.0)[0] == 200
 
 
 def start_model_server(service: str, backend: str, log_dir: Path, options: tuple[str, ...] = ()

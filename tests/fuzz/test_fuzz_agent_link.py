@@ -177,12 +177,16 @@ def streams(base: common_pb2.Observation) -> st.SearchStrategy[Stream]:
     return build()
 
 
-def expected(stream: Stream) -> tuple[grpc.StatusCode, set[str]]:
-    """OK for a clean stream, else INVALID_ARGUMENT naming a fault of the first bad message."""
+def expected(stream: Stream) -> tuple[set[grpc.StatusCode], set[str]]:
+    """The codes a correct orchestrator may end ``stream`` with, and the words its refusal must use: OK only for a
+    stream without a certain fault; INVALID_ARGUMENT naming a fault of a message up to the first certainly bad one
+    (a message whose faults are all uncertain, a truncated JPEG, may be refused or passed)."""
+    names: set[str] = set()
     for faults in stream.faults:
+        names |= {n for f in faults for n in f.names}
         if any(f.certain for f in faults):
-            return grpc.StatusCode.INVALID_ARGUMENT, {n for f in faults for n in f.names}
-    return grpc.StatusCode.OK, set()
+            return {grpc.StatusCode.INVALID_ARGUMENT}, names
+    return {grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT} if names else {grpc.StatusCode.OK}, names
 
 
 def run_stream(channel: grpc.Channel, stream: Stream) -> tuple[grpc.StatusCode, str]:
@@ -215,9 +219,9 @@ def test_agent_link_streams(orchestrator, twin_observation, cases: int) -> None:
     @given(stream=streams(twin_observation))
     def one(stream: Stream) -> None:
         code, details = run_stream(channel, stream)
-        want, names = expected(stream)
+        allowed, names = expected(stream)
         told = f"{stream!r} -> {code.name}: {details[:300]!r}"
-        assert code == want, told
+        assert code in allowed, told
         if code == grpc.StatusCode.INVALID_ARGUMENT:
             assert any(n.lower() in details.lower() for n in names), told
         assert orchestrator.healthy(), f"orchestrator unhealthy:\n{orchestrator.log_tail()}"

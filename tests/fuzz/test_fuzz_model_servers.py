@@ -50,7 +50,10 @@ SUBTASKS = tuple(s.text for s in VOCAB.subtasks + VOCAB.arm_explicit)
 def horizon(draw: Draw, request: Message, c: Contract) -> Fault | None:
     h = draw(st.one_of(st.integers(0, 60), st.just(MAX_HORIZON), st.integers(MAX_HORIZON + 1, 2**32 - 1)))
     request.horizon = h
-    return Fault(f"horizon {h}", ("horizon",)) if h > MAX_HORIZON else None
+    if h > MAX_HORIZON:
+        return Fault(f"horizon {h}", ("horizon",))
+    # above the card's H a backend may serve (the scripted one plans any length) or refuse (a policy's fixed H)
+    return Fault(f"horizon {h} over the card's", ("horizon",), certain=False) if h > c.horizon else None
 
 
 def epoch(draw: Draw, request: Message, c: Contract) -> None:
@@ -91,10 +94,10 @@ def fuzz_raw(server: ModelServerProcess, methods: Sequence[tuple[str, bytes]], c
     strategy = st.one_of(*(st.tuples(st.just(m), raw_payloads(valid)) for m, valid in methods))
 
     @fuzz_settings(cases)
-    @given(method_payload=strategy)
-    def one(method_payload: tuple[str, bytes]) -> None:
-        method, payload = method_payload
-        code, details = call(channel, method, payload)
+    @given(method_case=strategy)
+    def one(method_case: tuple[str, Case]) -> None:
+        method, case = method_case
+        code, details = call(channel, method, case.payload)
         assert code in (grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT), (method, code, details)
         assert code == grpc.StatusCode.OK or details, method
         assert server.serving(), server.log_tail()
