@@ -6,6 +6,7 @@ import asyncio
 import time
 from collections.abc import AsyncIterator, Callable
 
+from orchestrator.uplink import UplinkError
 from trisystem.v1 import agent_pb2, common_pb2
 
 
@@ -29,6 +30,7 @@ class RobotLink:
         # new episode (or a new connection of the same robot) must continue above it, never restart at 0.
         self.epoch = 0
         self.closed = asyncio.Event()
+        self.error: UplinkError | None = None  # why the orchestrator ended the stream, if it did
         self.on_observation: Callable[[common_pb2.Observation], None] | None = None
         self.on_report: Callable[[agent_pb2.AgentReport], None] | None = None
         self._outbox: asyncio.Queue[agent_pb2.AgentDown | None] = asyncio.Queue()
@@ -60,9 +62,11 @@ class RobotLink:
         """Seconds since the agent last sent anything (its hello, an observation or a report)."""
         return time.monotonic() - self._heard
 
-    def close(self) -> None:
-        """The stream ended: wake the writer and anyone waiting on ``closed``."""
+    def close(self, error: UplinkError | None = None) -> None:
+        """The stream ended (``error``: the orchestrator refused a message): wake the writer and anyone waiting on
+        ``closed``."""
         if not self.closed.is_set():
+            self.error = error
             self.closed.set()
             self._outbox.put_nowait(None)
 

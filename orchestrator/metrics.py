@@ -42,8 +42,9 @@ CHUNKS_DISCARDED = Counter("trisystem_chunks_discarded", "Action chunks dropped 
                            ["robot", "reason"], registry=REGISTRY)
 CONTROL_OVERRUNS = Counter("trisystem_control_overruns", "Control periods the agent reported as overrun",
                            ["robot"], registry=REGISTRY)
-LINK_REFUSALS = Counter("trisystem_link_refusals", "Agents refused on AgentLink, by why (a bad hello, a robot id "
-                        "already connected)", ["robot", "reason"], registry=REGISTRY)
+LINK_REFUSALS = Counter("trisystem_link_refusals", "Agents refused on AgentLink and streams ended over a malformed "
+                        "message, by why (a bad hello, a robot id already connected, a certificate for another "
+                        "robot, a malformed observation)", ["robot", "reason"], registry=REGISTRY)
 TLS_REFUSED = Counter("trisystem_tls_refused", "Peers refused on a secured link, by why (link: agent)",
                       ["link", "reason"], registry=REGISTRY)
 CRITIC_VALUE = Gauge("trisystem_critic_value", "Latest Critic progress value V_t in [-1, 0]", ["robot"],

@@ -36,10 +36,12 @@ from orchestrator.session import HEAD_CAMERA, Session
 from orchestrator.session_config import SessionConfig
 from orchestrator.store import TaskStore
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
+from orchestrator.uplink import Uplink, UplinkError, hello_of
 from trisystem import codec, defaults, vocabulary
 from trisystem.tls import ROBOT_URI_PREFIX, TLSConfig
 from trisystem.tls_gate import TLSGate, log_refusal
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
+from trisystem.wire import Unparsable, generic_handler
 
 JPEG_QUALITY = 85
 log = logging.getLogger(__name__)
@@ -105,7 +107,9 @@ class Orchestrator:
         self._clients = ModelClients(self.config.endpoints, self.config.deadlines, tls)
         self._server = grpc.aio.server(options=[("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                                                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
-        agent_pb2_grpc.add_AgentLinkServicer_to_server(AgentLinkService(self), self._server)
+        service = AgentLinkService(self)
+        self._server.add_generic_rpc_handlers((generic_handler(agent_pb2.DESCRIPTOR.services_by_name["AgentLink"],
+                                                               {"Connect": service.Connect}),))
         if tls is None:
             bound = self._server.add_insecure_port(f"{host}:{port}")
             if bound == 0:
@@ -340,24 +344,27 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
     def __init__(self, orchestrator: Orchestrator) -> None:
         self.orch = orchestrator
 
-    async def Connect(self, request_iterator: AsyncIterator[agent_pb2.AgentUp],  # noqa: N802 (gRPC's name)
+    async def Connect(self, request_iterator: AsyncIterator[agent_pb2.AgentUp | Unparsable],  # noqa: N802
                       context: grpc.aio.ServicerContext) -> AsyncIterator[agent_pb2.AgentDown]:
         try:
             first = await anext(aiter(request_iterator))
         except StopAsyncIteration:
             return
         peer = context.peer()
-        refusal = admission.hello_refusal(first)
+        try:
+            hello = hello_of(first)
+        except UplinkError as e:
+            admission.refuse(context, admission.malformed(e), _announced(first), peer)
+            return
+        peer, refusal = self.orch.admit(hello.robot_id, peer)
         if refusal is None:
-            peer, refusal = self.orch.admit(first.hello.robot_id, peer)
-        if refusal is None:
-            link = RobotLink(first.hello, peer=peer)
+            link = RobotLink(hello, peer=peer)
             refusal = self.orch.register(link)
         if refusal is not None:
-            admission.record(refusal, first.hello.robot_id, peer)
-            await context.abort(refusal.code, refusal.message)  # raises: the stream ends with this status
+            admission.refuse(context, refusal, hello.robot_id, peer)
+            return
         await context.send_initial_metadata((defaults.LINK_ACCEPTED_HEADER,))
-        reader = asyncio.create_task(self._read(request_iterator, link))
+        reader = asyncio.create_task(self._read(request_iterator, link, Uplink(hello)))
         try:
             async for message in link.outgoing():
                 yield message
@@ -365,10 +372,14 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             reader.cancel()
             link.close()
             self.orch.unregister(link)
+        if link.error is not None:
+            admission.refuse(context, admission.malformed(link.error), link.id, link.peer)
 
-    async def _read(self, request_iterator: AsyncIterator[agent_pb2.AgentUp], link: RobotLink) -> None:
+    async def _read(self, request_iterator: AsyncIterator[agent_pb2.AgentUp | Unparsable], link: RobotLink,
+                    uplink: Uplink) -> None:
         try:
             async for up in request_iterator:
+                up = uplink.check(up)
                 kind = up.WhichOneof("msg")
                 if kind == "observation":
                     metrics.ACTIONS_BUFFERED.labels(robot=link.id).set(up.observation.actions_buffered)
@@ -377,6 +388,8 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
                     if up.report.kind == agent_pb2.AgentReport.CONTROL_STATS:
                         _control_stats(link.id, up.report.control)
                     link.deliver_report(up.report)
+        except UplinkError as e:
+            link.close(e.with_traceback(None))  # kept on the link: its traceback would hold this frame and the message
         except (grpc.aio.AioRpcError, asyncio.CancelledError):
             pass
         finally:
@@ -392,6 +405,11 @@ def _tls_refusal(address: str, reason: str, detail: str) -> admission.Refusal:
     log_refusal(LINK, address, reason, detail)
     _count_refusal(reason)
     return admission.Refusal(grpc.StatusCode.PERMISSION_DENIED, reason, f"refused: {detail}")
+
+
+def _announced(first: agent_pb2.AgentUp | Unparsable) -> str:
+    """The robot id a first message announces ("" when it is no hello)."""
+    return first.hello.robot_id if not isinstance(first, Unparsable) and first.WhichOneof("msg") == "hello" else ""
 
 
 def _control_stats(robot: str, stats: agent_pb2.ControlStats) -> None:

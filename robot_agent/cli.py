@@ -43,6 +43,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--clock", default="wall", choices=("wall", "sim"),
                         help="wall: the control rate in real time; sim: a tick runs only when the orchestrator says "
                         "so (lockstep, for evaluation on the twin)")
+    parser.add_argument("--metrics-port", type=int, default=None,
+                        help="serve the agent's Prometheus /metrics (refused chunks, limited actions) on this port")
+    parser.add_argument("--metrics-host", default="127.0.0.1", help="address of the /metrics endpoint")
     parser.add_argument("-v", "--verbose", action="store_true")
     tls.add_arguments(parser, server=False)
     parser.set_defaults(func=_run)
@@ -58,7 +61,8 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     robot = make_robot(args.robot)
     config = AgentConfig(robot_id=args.robot_id, robot_kind=args.robot, link=link, capture_hz=args.capture_hz,
-                         jpeg_quality=args.jpeg_quality, log_path=args.log, lockstep=args.clock == "sim")
+                         jpeg_quality=args.jpeg_quality, log_path=args.log, lockstep=args.clock == "sim",
+                         metrics_host=args.metrics_host, metrics_port=args.metrics_port)
     agent = Agent(robot, config)
 
     def _shutdown(signum: int, frame: object) -> None:

@@ -6,9 +6,10 @@ raised message limits, and a graceful stop. Blocking model calls run on one work
 event loop keeps answering health checks while a model computes. Each service (``services/<name>/server.py``)
 contributes a ``ServiceDefinition``: its gRPC servicer and its backend registry.
 
-Status codes: a request that cannot be served as sent (bad tensor, truncated image, unknown camera, NaN,
-unknown subtask, or a backend's ``ValueError``) gets INVALID_ARGUMENT naming the problem; a request before
-the backend is ready gets UNAVAILABLE; any other backend failure gets INTERNAL.
+Status codes: a request that cannot be served as sent (bytes that do not parse, bad tensor, truncated image, unknown
+camera, NaN, unknown subtask, or a backend's ``ValueError``) gets INVALID_ARGUMENT naming the problem; a request
+before the backend is ready gets UNAVAILABLE; any other backend failure gets INTERNAL. A message over
+``max_message_bytes`` is refused by gRPC itself with RESOURCE_EXHAUSTED, before any of this code runs.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ import importlib
 import logging
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NoReturn, TypeVar
+from typing import Any, TypeVar
 
 import grpc
+from google.protobuf.descriptor import ServiceDescriptor
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -39,6 +41,7 @@ from trisystem.tls_gate import TLSGate
 from trisystem.v1 import common_pb2
 from trisystem.views import CAMERAS
 from trisystem.vocabulary import Vocabulary
+from trisystem.wire import Unparsable, generic_handler, status_details
 
 log = logging.getLogger("trisystem.services")
 
@@ -75,13 +78,17 @@ class ServiceDefinition:
     """What one of the three services adds to the bootstrap."""
 
     name: str  # "brain", "cerebellum", "critic"
-    grpc_name: str  # full gRPC service name, e.g. "trisystem.v1.Brain"
+    descriptor: ServiceDescriptor  # the proto service, e.g. trisystem.v1.Brain
     registry: dict[str, str]  # backend name -> "module:Class"
     backend_type: type  # the service's backend interface (an ABC, so not type[Backend] for mypy)
-    make_servicer: Callable[[ModelServer], Any]
-    add_servicer: Callable[[Any, grpc.aio.Server], None]
+    make_servicer: Callable[[ModelServer], Any]  # an object with one coroutine method per RPC of ``descriptor``
     default_port: int
     default_backend: str
+
+    @property
+    def grpc_name(self) -> str:
+        """The full gRPC service name, e.g. "trisystem.v1.Brain"."""
+        return str(self.descriptor.full_name)
 
 
 def service_definition(name: str) -> ServiceDefinition:
@@ -187,7 +194,7 @@ class ModelServer:
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
         ])
         self.servicer = self.service.make_servicer(self)
-        self.service.add_servicer(self.servicer, server)
+        server.add_generic_rpc_handlers((self._handlers(),))
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         for name in (health.OVERALL_HEALTH, self.service.grpc_name):
             await self._health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -229,6 +236,19 @@ class ModelServer:
         if port == 0:
             raise OSError(f"{self.service.name}: cannot listen on {address}")
         return port
+    def _handlers(self) -> grpc.GenericRpcHandler:
+        """The servicer's RPCs; bytes that are not the request message get INVALID_ARGUMENT naming its type."""
+        return generic_handler(self.service.descriptor, {
+            m.name: self._guarded(m.name, getattr(self.servicer, m.name)) for m in self.service.descriptor.methods})
+
+    def _guarded(self, method: str, behaviour: Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]
+                 ) -> Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]:
+        async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            if isinstance(request, Unparsable):
+                return self._refuse(context, method, grpc.StatusCode.INVALID_ARGUMENT,
+                                    f"the request is {request.reason}")
+            return await behaviour(request, context)
+        return handle
 
     async def _load(self) -> None:
         t0 = time.monotonic()
@@ -283,12 +303,12 @@ class ModelServer:
         self._worker.shutdown(wait=False, cancel_futures=True)
         self.metrics.stop_http()
 
-    async def unary(self, context: grpc.aio.ServicerContext, method: str, work: Callable[[ModelClock], R]) -> R:
+    async def unary(self, context: grpc.aio.ServicerContext, method: str, work: Callable[[ModelClock], R]) -> R | None:
         """Run ``work(clock)`` (decode, model call inside ``with clock:``, encode) on the worker thread and map
-        its outcome to a status code, counting it and observing the model time."""
+        its outcome to a status code, counting it and observing the model time. On failure the status is set on
+        ``context`` and None returned, which the servicer returns as its answer."""
         if not self._ready:
-            await self._abort(context, method, grpc.StatusCode.UNAVAILABLE,
-                              f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)")
+            return self._refuse(context, method, grpc.StatusCode.UNAVAILABLE, self._not_ready())
         clock = ModelClock()
         remaining = context.time_remaining()
         deadline = None if remaining is None else time.monotonic() + remaining
@@ -296,38 +316,43 @@ class ModelServer:
             response = await asyncio.get_running_loop().run_in_executor(self._worker, _unless_expired, work, clock,
                                                                         deadline)
         except _Expired:
-            await self._abort(context, method, grpc.StatusCode.DEADLINE_EXCEEDED,
-                              "deadline passed while queued behind another model call")
+            return self._refuse(context, method, grpc.StatusCode.DEADLINE_EXCEEDED,
+                                "deadline passed while queued behind another model call")
         except ValueError as e:
-            await self._abort(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            return self._refuse(context, method, grpc.StatusCode.INVALID_ARGUMENT, str(e))
         except BackendUnavailable as e:
-            await self._abort(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
+            return self._refuse(context, method, grpc.StatusCode.UNAVAILABLE, str(e))
         except NoAnswer as e:
-            await self._abort(context, method, grpc.StatusCode.ABORTED, str(e))
+            return self._refuse(context, method, grpc.StatusCode.ABORTED, str(e))
         except asyncio.CancelledError:
             self.metrics.count(method, grpc.StatusCode.CANCELLED.name)
             raise
         except Exception as e:
             log.exception("%s.%s failed", self.service.name, method)
-            await self._abort(context, method, grpc.StatusCode.INTERNAL,
-                              f"{self.service.name} backend {self.backend_name} failed: {type(e).__name__}: {e}")
+            return self._refuse(context, method, grpc.StatusCode.INTERNAL,
+                                f"{self.service.name} backend {self.backend_name} failed: {type(e).__name__}: {e}")
         self.metrics.model_seconds.observe(clock.seconds)
         self.metrics.count(method, grpc.StatusCode.OK.name)
         return response
 
-    async def describe(self, context: grpc.aio.ServicerContext) -> common_pb2.ModelCard:
-        """The ``Describe`` answer: the backend's card, the server's version."""
+    async def describe(self, context: grpc.aio.ServicerContext) -> common_pb2.ModelCard | None:
+        """The ``Describe`` answer: the backend's card, the server's version (None with UNAVAILABLE set on
+        ``context`` before the backend is ready)."""
         if not self._ready:
-            await self._abort(context, "Describe", grpc.StatusCode.UNAVAILABLE,
-                              f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)")
+            return self._refuse(context, "Describe", grpc.StatusCode.UNAVAILABLE, self._not_ready())
         self.metrics.count("Describe", grpc.StatusCode.OK.name)
         return card_to_proto(self.service.name, self.card)
 
-    async def _abort(self, context: grpc.aio.ServicerContext, method: str, code: grpc.StatusCode,
-                     details: str) -> NoReturn:
+    def _not_ready(self) -> str:
+        return f"{self.service.name} backend {self.backend_name} is not ready (loading or warming up)"
+
+    def _refuse(self, context: grpc.aio.ServicerContext, method: str, code: grpc.StatusCode, details: str) -> None:
+        """Count the failure and set its status on ``context``; gRPC discards the (None) answer of a non-OK call.
+        Not ``context.abort``: its exception's traceback forms a reference cycle with the handler's frames, which
+        kept each refused request (megabytes of frames) alive until the next full garbage collection."""
         self.metrics.count(method, code.name)
-        await context.abort(code, details)
-        raise AssertionError("unreachable: context.abort raises")
+        context.set_code(code)
+        context.set_details(status_details(details))
 
 
 def host_port(host: str, port: int) -> str:
