@@ -24,8 +24,11 @@ from trisystem.observation import RobotObservation
 MODELS = Path(__file__).resolve().parents[3] / "models" / "cerebellum"
 DEFAULT_CHECKPOINT = MODELS / "flow"
 # A state this many training standard deviations from the training mean is no robot pose the policy has seen; its
-# normalized value would also push the network out of float32 range (a NaN chunk).
-MAX_STATE_DEVIATIONS = 100.0
+# normalized value would also push the network out of float32 range (a NaN chunk). The deviation is counted in
+# units of at least STATE_UNIT_FLOOR (rad): a joint that barely moved in training (a gripper held shut) has a tiny
+# standard deviation, and a pose 0.1 rad off it is still a pose.
+MAX_STATE_DEVIATIONS = 1000.0
+STATE_UNIT_FLOOR = 0.01
 
 
 @dataclass(frozen=True)
@@ -101,12 +104,13 @@ class FlowCerebellum(CerebellumBackend):
                 raise ValueError(f"horizon {i.horizon} asked; this policy predicts chunks of at most {h} steps")
         tiles = np.stack([p.config.views.tile(i.obs.images) for i in items])
         states = np.stack([np.asarray(i.obs.state, np.float32) for i in items])
-        deviations = np.abs(states.astype(np.float64) - p.normalizer.state_mean) / p.normalizer.state_std
+        deviations = (np.abs(states.astype(np.float64) - p.normalizer.state_mean)
+                      / np.maximum(p.normalizer.state_std, STATE_UNIT_FLOOR))
         if (deviations > MAX_STATE_DEVIATIONS).any():
             row, joint = (int(k) for k in np.argwhere(deviations > MAX_STATE_DEVIATIONS)[0])
             raise ValueError(f"state entry {joint} = {states[row, joint]:g} is {deviations[row, joint]:.3g} training "
-                             f"standard deviations from the mean (at most {MAX_STATE_DEVIATIONS:g}): not a pose this "
-                             "policy can act from")
+                             f"standard deviations (of at least {STATE_UNIT_FLOOR:g}) from the mean (at most "
+                             f"{MAX_STATE_DEVIATIONS:g}): not a pose this policy can act from")
         noise = self.options.noise_scale * torch.stack(
             [torch.randn(h * p.config.action_dim, generator=torch.Generator().manual_seed(i.seed)) for i in items])
         chunks = p.predict(tiles, states, [i.subtask for i in items], noise, self.steps)
