@@ -24,7 +24,7 @@ resources:
   - orchestrator.yaml
 
 secretGenerator:
-  # The control-panel bearer token (at least 16 characters), read by the orchestrator as $TRISYSTEM_TOKEN.
+  # The control-panel bearer token (at least 16 characters), mounted where the orchestrator reads it.
   - name: panel-token
     files: [token=secrets/token]
   # Each process gets the CA's certificate and its own certificate and key, never ca.key.

@@ -48,8 +48,6 @@ spec:
             - {name: link, containerPort: 8701}
           env:
             - {name: TRISYSTEM_HOME, value: /var/lib/trisystem}
-            - name: TRISYSTEM_TOKEN
-              valueFrom: {secretKeyRef: {name: panel-token, key: token}}
             - {name: TRISYSTEM_TLS_CA, value: /run/secrets/tls/ca.pem}
             # One certificate for its three roles: the agent link's server, the model servers' client, the panel.
             - {name: TRISYSTEM_TLS_CERT, value: /run/secrets/tls/orchestrator.pem}
@@ -60,6 +58,9 @@ spec:
             - {name: TRISYSTEM_HTTPS_KEY, value: /run/secrets/tls/orchestrator.key}
           volumeMounts:
             - {name: state, mountPath: /var/lib/trisystem}
+            # The panel token as a file where the orchestrator reads it, as compose mounts it: not $TRISYSTEM_TOKEN,
+            # which every process started in the container would inherit.
+            - {name: panel-token, mountPath: /var/lib/trisystem/.trisystem/token, subPath: token, readOnly: true}
             - {name: tls, mountPath: /run/secrets/tls, readOnly: true}
           # /api/health answers 200 while the process serves, whatever the model servers do: a Brain that is down
           # must not restart the orchestrator. The kubelet does not verify the certificate of an HTTPS probe.
@@ -84,6 +85,8 @@ spec:
       volumes:
         - name: tls
           secret: {secretName: orchestrator-tls, defaultMode: 288}
+        - name: panel-token
+          secret: {secretName: panel-token, defaultMode: 288}
   volumeClaimTemplates:
     # runs/<id>/ (trace, summary, head-camera video, timeline) and runs/tasks.sqlite3; ReadWriteOnce: one writer.
     - metadata:
