@@ -35,7 +35,9 @@ IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
 IDLE_RISE = 0.012  # m per control step
 RIGHTING_DROP = 0.01  # m: a righted cup is released this high above the table
 PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
-LIMIT_SLACK = 0.1  # a measured state may overshoot a joint limit this much (rad; gripper opening) and still be planned
+# A measured state may overshoot a joint limit this much (rad; gripper opening) and still be planned: a push in a
+# Fallen recording drove the right wrist 0.19 rad past its limit. Far beyond it is no state of this robot.
+LIMIT_SLACK = 0.5
 MISS_CUP = 0.075  # missed-grasp shift for a cup (m): beyond the finger pads' half width plus the cup radius
 MISS_BOWL = 0.055  # missed-grasp shift for a bowl (m): outward, both fingers outside the lip
 
