@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_agent.twin import task
+from robot_agent.twin import scene, task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.episode import StepRecord, run_expert_episode
 from robot_agent.twin.expert import ExpertPlanner
@@ -40,6 +40,18 @@ def test_plan_chunk_rejects_bad_input(env: TablewareEnv, planner: ExpertPlanner)
         planner.plan_chunk(obs.state, obs.privileged, "pick and place the cup", horizon=0)
     with pytest.raises(KeyError, match="not in"):
         planner.plan_chunk(obs.state, obs.privileged, "juggle the plate")
+
+
+def test_a_state_a_push_drove_past_a_joint_limit_is_planned_but_no_robot_pose_is_not(
+        env: TablewareEnv, planner: ExpertPlanner) -> None:
+    obs = env.reset("fallen", 0)
+    wrist = scene.joint_names().index("right_wrist_angle")
+    pushed = obs.state.astype(np.float64)
+    pushed[wrist] = env.spec.lower[wrist] - 0.19  # measured in a Fallen recording
+    assert planner.plan_chunk(pushed, obs.privileged, "pick and place the cup").shape == (50, 14)
+    pushed[wrist] = 100.0
+    with pytest.raises(ValueError, match="right_wrist_angle"):
+        planner.plan_chunk(pushed, obs.privileged, "pick and place the cup")
 
 
 def test_ordered_episode_succeeds_with_sound_progress(env: TablewareEnv, planner: ExpertPlanner,
