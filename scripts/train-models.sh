@@ -58,9 +58,19 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
 stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
   $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 8 --seed 0 --threads 2 \
     --cache "$DATA/brain-cache"
-  $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/eval" --source gt --json "$DATA/brain/eval.json"
+  # held out: seeds 1100-1107, no trainer's, cups on the right as in training; Left cup apart (out of distribution)
+  for sc in ordered scattered fallen; do brain_eval_part "$DATA/brain-eval" "$sc"; done
+  brain_eval_part "$DATA/brain-eval-left" left_cup
+  $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"
+  $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval-left" --source gt \
+    --json "$DATA/brain/eval-left-cup.json"
   $T brain export --checkpoint "$DATA/brain/tiny" --out models/brain/tiny --manifest models/MANIFEST.json \
     --metrics "$DATA/brain/eval.json"
+  cp "$DATA/brain/eval.json" "$DATA/brain/eval.png" "$DATA/brain/eval-left-cup.json" models/brain/tiny/
+}
+brain_eval_part() {  # DIR SCENARIO: the Brain's 8 held-out episodes of SCENARIO, resumable
+  $T twin collect --scenario "$2" --seed-start 1100 --episodes 8 --faults 0.3 --cups-right-only --out "$1" \
+    --resume --no-progress
 }
 
 stage_annotation() {

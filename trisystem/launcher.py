@@ -32,6 +32,7 @@ from trisystem import defaults
 from trisystem.tls import CA_FILE, TLSConfig
 
 REPO = Path(__file__).resolve().parent.parent
+LEARNED_BRAIN = REPO / "models" / "brain" / "tiny"
 LEARNED_CRITIC = REPO / "models" / "critic" / "tiny"
 LEARNED_CEREBELLUM = REPO / "models" / "cerebellum" / "flow"
 TOKEN_ENV = "TRISYSTEM_TOKEN"
@@ -58,7 +59,7 @@ class StackConfig:
     brain_port: int = defaults.BRAIN_PORT
     cerebellum_port: int = defaults.CEREBELLUM_PORT
     critic_port: int = defaults.CRITIC_PORT
-    brain_backend: str = "oracle"
+    brain_backend: str | None = None  # None: the learned Brain if its checkpoint exists, else the oracle
     cerebellum_backend: str | None = None  # None: the learned flow policy if its checkpoint exists, else scripted
     critic_backend: str | None = None  # None: the learned critic if its checkpoint exists, else the oracle
     # ``key=value`` options of each model server's backend (``trisystem serve ... --option``)
@@ -90,6 +91,14 @@ class StackConfig:
         """The ``--tls-*`` flags of child ``name``; none without ``tls_dir``."""
         config = self.tls(name, server=server)
         return [] if config is None else config.flags()
+
+    def brain(self) -> tuple[str, list[str]]:
+        """The Brain backend and its options: ``florence2`` on ``models/brain/tiny`` when present."""
+        if self.brain_backend is not None:
+            return self.brain_backend, _options(self.brain_options)
+        if LEARNED_BRAIN.is_dir():
+            return "florence2", _options((f"checkpoint={LEARNED_BRAIN}", *self.brain_options))
+        return "oracle", _options(self.brain_options)
 
     def critic(self) -> tuple[str, list[str]]:
         """The Critic backend and its options: ``florence2`` on ``models/critic/tiny`` when present."""
@@ -252,6 +261,7 @@ class Stack:
     def _children(self) -> list[Child]:
         c = self.config
         cli = [sys.executable, "-m", "trisystem.cli"]
+        brain, brain_options = c.brain()
         critic, critic_options = c.critic()
         cerebellum, cerebellum_options = c.cerebellum()
 
@@ -272,7 +282,7 @@ class Stack:
                          lambda: robot_connected(c, robot_id), f"robot {robot_id} listed by GET /api/robots")
 
         children = [
-            server("brain", c.brain_backend, c.brain_port, _options(c.brain_options)),
+            server("brain", brain, c.brain_port, brain_options),
             server("cerebellum", cerebellum, c.cerebellum_port, cerebellum_options),
             server("critic", critic, c.critic_port, critic_options),
             Child("orchestrator", [*cli, "orchestrator", "--host", c.host, "--http-port", str(c.http_port),

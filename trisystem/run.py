@@ -148,7 +148,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Fill the parser of ``trisystem up`` or ``trisystem run``."""
     parser.add_argument("--critic-backend", default=None,
                         help="Critic backend (default: florence2 on models/critic/tiny if present, else oracle)")
-    parser.add_argument("--brain-backend", default="oracle")
+    parser.add_argument("--brain-backend", default=None,
+                        help="Brain backend (default: florence2 on models/brain/tiny if present, else oracle)")
     parser.add_argument("--cerebellum-backend", default=None,
                         help="Cerebellum backend (default: flow on models/cerebellum/flow if present, else scripted)")
     parser.add_argument("--robot-id", default=defaults.ROBOT_ID)
@@ -213,7 +214,7 @@ def _up(args: argparse.Namespace) -> int:
         for ch in stack.children:
             _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
         took = stack.wait_ready(progress=_say)
-        _say(f"all five processes ready in {took:.1f} s (brain: {config.brain_backend}, cerebellum: "
+        _say(f"all five processes ready in {took:.1f} s (brain: {config.brain()[0]}, cerebellum: "
              f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
         links = "plaintext (loopback only)" if config.tls_dir is None else f"mutual TLS ({config.tls_dir})"
         _say(f"gRPC links: {links}")
@@ -244,7 +245,7 @@ def _run(args: argparse.Namespace) -> int:
     config = _config(args)
     signal.signal(signal.SIGTERM, _interrupt)
     if not orchestrator_up(config):
-        _say(f"backends: brain {config.brain_backend}, cerebellum {config.cerebellum()[0]}, "
+        _say(f"backends: brain {config.brain()[0]}, cerebellum {config.cerebellum()[0]}, "
              f"critic {config.critic()[0]}")
     try:
         result = run_episode(config, scenario=args.scenario, mode=args.mode, seed=args.seed,

@@ -14,7 +14,8 @@ def _train(args: argparse.Namespace) -> int:
 
     recipe = M.get_recipe(args.recipe, **({"view_size": args.view_size} if args.view_size else {}))
     over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
-                              ("source", args.source), ("window", args.window)) if v is not None}
+                              ("source", args.source), ("window", args.window),
+                              ("rare_boost", args.rare_boost)) if v is not None}
     if args.arm_explicit:
         over["arm_explicit"] = True
     recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, **over))
@@ -62,6 +63,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--arm-explicit", action="store_true", help="answers in the arm-explicit phrasing (Table 2)")
     t.add_argument("--view-size", type=int, default=0)
     t.add_argument("--window", type=int, help="frames on each side of a decision moment")
+    t.add_argument("--rare-boost", type=int,
+                   help="repeat rare (moment kind, answer) groups towards the median group, at most this often")
     t.add_argument("--epochs", type=int)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)

@@ -88,9 +88,14 @@ def test_served_and_blind_to_privileged_truth(brain_checkpoint: Path) -> None:
     backend = load_backend(BACKENDS, "florence2", {"checkpoint": str(brain_checkpoint), "min_prob": "0"})
     backend.load()
     assert backend.card().reads_privileged is False
-    answers = {backend.plan(_obs(1, t), VOCAB.instruction, VOCAB.completed(VOCAB.subtasks[0].text))
-               for t in (None, lie)}
-    assert len(answers) == 1
+
+    def outcome(truth: PrivilegedTruth | None) -> str:  # the plan, or the refusal naming what it preferred
+        try:
+            return backend.plan(_obs(1, truth), VOCAB.instruction, VOCAB.completed(VOCAB.subtasks[0].text))
+        except NoAnswer as e:
+            return str(e)
+
+    assert outcome(None) == outcome(lie)
     with serve_in_thread("brain", "florence2", {"checkpoint": str(brain_checkpoint), "min_prob": "1.0"}) as srv:
         stub = brain_pb2_grpc.BrainStub(grpc.insecure_channel(
             srv.address, options=[("grpc.max_send_message_length", 1 << 24)]))

@@ -20,6 +20,7 @@ PARTS: dict[str, str] = {
     "services": "services.common.bench",
     "transport": "trisystem.bench.runtime",
     "cerebellum": "services.cerebellum.flow.bench",
+    "brain": "services.brain.learned.bench",
 }
 
 

@@ -22,7 +22,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Add the ``eval`` subcommands to ``parser``."""
     sub = parser.add_subparsers(dest="eval_command", metavar="SUBCOMMAND")
     e = sub.add_parser("episodes", help="closed-loop episodes with the backends named, scored from the twin")
-    for service, default in (("brain", "oracle"), ("cerebellum", None), ("critic", None)):
+    for service, default in (("brain", None), ("cerebellum", None), ("critic", None)):
         e.add_argument(f"--{service}", default=default,
                        help=f"{service} backend (default: {default or 'the learned one if committed'})")
         e.add_argument(f"--{service}-option", action="append", default=[], metavar="KEY=VALUE")

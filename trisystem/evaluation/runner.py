@@ -60,7 +60,7 @@ def stack_config(args: argparse.Namespace, backends: dict[str, tuple[str | None,
     brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
     return StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
                        critic_port=critic, robot_id="eval", robots=args.robots, clock=args.clock,
-                       brain_backend=backends["brain"][0] or "oracle", brain_options=backends["brain"][1],
+                       brain_backend=backends["brain"][0], brain_options=backends["brain"][1],
                        cerebellum_backend=backends["cerebellum"][0], cerebellum_options=backends["cerebellum"][1],
                        critic_backend=backends["critic"][0], critic_options=backends["critic"][1],
                        orchestrator_args=(*timing, *orchestrator_args))
@@ -76,7 +76,7 @@ def run_episodes(args: argparse.Namespace, backends: dict[str, tuple[str | None,
     config = stack.config if stack is not None else stack_config(args, backends, orchestrator_args)
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     settings = {
-        "backends": {"brain": config.brain_backend, "cerebellum": config.cerebellum()[0],
+        "backends": {"brain": config.brain()[0], "cerebellum": config.cerebellum()[0],
                      "critic": config.critic()[0]},
         "options": {k: list(v[1]) for k, v in backends.items()}, "mode": args.mode, "seeds": seeds,
         "orchestrator_args": list(orchestrator_args), **clock_settings(args)}

@@ -20,11 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from trisystem.evaluation.runner import add_episode_arguments, clock_settings, run_episodes, stack_config
-from trisystem.launcher import LEARNED_CEREBELLUM, LEARNED_CRITIC, REPO, Stack, control_token, home_dir
+from trisystem.launcher import LEARNED_BRAIN, LEARNED_CEREBELLUM, LEARNED_CRITIC, REPO, Stack, control_token, home_dir
 
 MODES = ("single", "dual", "tri")
 SCENARIOS = ("ordered", "scattered", "left_cup", "fallen")
-LEARNED_BRAIN = REPO / "models" / "brain" / "tiny"
 SINGLE_CEREBELLUM = REPO / "models" / "cerebellum" / "single"  # trained on the instruction only (the Single baseline)
 # Table 1 of the paper (Arrange the Tableware, pi0.5, successes of 10 real-world trials).
 PAPER_TABLE1 = {"single": {"ordered": 8, "scattered": 0, "left_cup": 0, "fallen": 2},

@@ -108,6 +108,17 @@ class Samples:
         return len(self.moments)
 
 
+def balanced_rows(moments: Sequence[Moment], max_boost: int) -> np.ndarray:
+    """Sample rows for one epoch: each (kind, target) group repeated round(median size / its size) times,
+    between 1 and ``max_boost``."""
+    groups: dict[tuple[str, str], list[int]] = {}
+    for i, m in enumerate(moments):
+        groups.setdefault((m.kind, m.target), []).append(i)
+    median = float(np.median([len(g) for g in groups.values()]))
+    return np.concatenate([np.tile(np.array(g), int(np.clip(round(median / len(g)), 1, max(1, max_boost))))
+                           for g in groups.values()])
+
+
 def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: BrainTrainConfig, views: ViewSpec,
                   cache_dir: Path, seed: int = 0, progress: bool = True) -> Samples:
     """The samples of ``episodes``, their views decoded once and cached."""

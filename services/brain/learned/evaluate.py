@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 
 from services.brain.learned import model as M
+from services.brain.learned.backend import Florence2Brain
+from services.brain.learned.bench import plan_latency
 from services.brain.learned.data import KINDS, build_samples
 from services.brain.learned.decoding import DecodeConfig, plan
-from services.common.learned.bench import latency, one_thread
 from services.common.learned.checkpoint import checkpoint_sha256
 from trisystem import vocabulary
 from trisystem.dataset.reader import open_dataset
@@ -69,12 +70,9 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     for p, t in zip(preds, truth, strict=True):
         confusion[t][p] += 1
     k, n = sum(right), len(right)
-    tile = brain.recipe.tile
-    frames = [{c: np.random.default_rng(i).integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in
-               brain.recipe.cameras} for i in range(8)]
-    with one_thread():
-        lat = latency([lambda f=f: plan(brain, tile(f)[None], [instruction], [""], args.decode)
-                       for f in frames * (args.latency_calls // 8)])
+    backend = Florence2Brain({"checkpoint": str(args.checkpoint), "min_prob": str(args.decode.min_prob)})
+    backend.load()
+    lat = plan_latency(backend, args.latency_calls)
     result = {
         "checkpoint": str(args.checkpoint), "checkpoint_sha256": checkpoint_sha256(args.checkpoint),
         "data": [str(d) for d in args.data], "label_source": cfg.source, "arm_explicit": cfg.arm_explicit,

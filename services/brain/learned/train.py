@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from services.brain.learned import model as M
-from services.brain.learned.data import KINDS, Samples, build_samples
+from services.brain.learned.data import KINDS, Samples, balanced_rows, build_samples
 from services.brain.learned.decoding import plan
 from services.common.learned.tiles import augment
 from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
@@ -85,15 +85,16 @@ def train(args: TrainArgs) -> dict[str, Any]:
     meta = {"seed": args.seed, "data": [str(d) for d in args.data], "train_episodes": train_eps,
             "val_episodes": val_eps, "train_config": dataclasses.asdict(cfg)}
     kinds = Counter(m.kind for m in tr.moments)
+    epoch_rows = balanced_rows(tr.moments, cfg.rare_boost)
 
     def metrics(history: list[dict[str, Any]]) -> dict[str, Any]:
         return {"recipe": args.recipe.name, "parameters": brain.num_parameters(), "seed": args.seed,
-                "train_samples": len(tr), "train_samples_by_kind": dict(kinds),
+                "train_samples": len(tr), "train_samples_by_kind": dict(kinds), "rows_per_epoch": len(epoch_rows),
                 "val_samples": len(va) if va is not None else 0, "source": cfg.source,
                 "arm_explicit": cfg.arm_explicit, "epochs": history, "final": history[-1] if history else {}}
 
     loop = Loop(out=out, optim=cfg, module=brain.model, params=brain.trainable_parameters(),
-                epoch_rows=np.arange(len(tr)), batch_loss=batch_loss,
+                epoch_rows=epoch_rows, batch_loss=batch_loss,
                 save=lambda done: brain.save(out, {**meta, "epochs_done": done}), metrics=metrics,
                 validate=(lambda: accuracy(brain, va, val_rows)) if va is not None and val_rows is not None else None,
                 seed=args.seed, resume=args.resume, progress=args.progress)
