@@ -12,8 +12,10 @@ A chunk replaces what is buffered and starts at the action aligned with "now" (t
 observation it answers was captured are skipped), so a chunk requested while the buffer runs low continues the
 motion instead of rewinding it.
 
-Every tick is logged with the epoch of the action it executed (in memory, and as JSON lines when configured); the
-execute loop's measured periods and overruns go to the orchestrator as ``CONTROL_STATS`` reports, and every
+Every tick is logged with the epoch of the action it executed (in memory, and as JSON lines when configured), and so
+are the chunks that arrived, the flushes, resets, episode starts and stops, the link's changes, and each hold that
+began with the moment and cause of the buffer running dry (``robot_agent.records``); the execute loop's measured
+periods and overruns go to the orchestrator as ``CONTROL_STATS`` reports, and every
 refused chunk and limited action is counted on the agent's metrics (``robot_agent.metrics``, served on
 ``metrics_port`` when set).
 
@@ -41,7 +43,7 @@ from robot_agent.guard import ActionGuard
 from robot_agent.link import AgentLinkClient, LinkConfig
 from robot_agent.lockstep import StepGate
 from robot_agent.metrics import AgentMetrics
-from robot_agent.records import ActionLog, ChunkRecord, LoopStats, TickRecord
+from robot_agent.records import ActionLog, ChunkRecord, HoldRecord, LinkRecord, LoopStats, TickRecord
 from robot_agent.robot import Robot
 from robot_agent.safety import ActionRejected
 from trisystem import codec, defaults
@@ -95,6 +97,8 @@ class Agent:
         self.rejected = 0
         self.chunks_refused = 0
         self.chunks: collections.deque[ChunkRecord] = collections.deque(maxlen=10_000)  # arrivals, newest last
+        self.links: collections.deque[LinkRecord] = collections.deque(maxlen=10_000)
+        self.holds: collections.deque[HoldRecord] = collections.deque(maxlen=10_000)
         self._robot_commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -104,6 +108,7 @@ class Agent:
         self._state_wanted_after: float | None = 0.0  # adopt the state of an observation captured after this
         self._adopt: np.ndarray | None = None
         self._last_epoch = 0
+        self._last_tick = -1  # the tick that executed the last action
         self._executed_total = 0
         self._seq = 0
         # executed-action count at each recent observation's capture: aligns a chunk with "now" on arrival
@@ -168,6 +173,13 @@ class Agent:
             self.buffer.clear()  # link lost: hold, never run on a plan nobody supervises
             if not self._stop.is_set():
                 log.warning("link lost: holding position")
+        self._note_link("up" if up else "lost")
+
+    def _note_link(self, kind: str, epoch: int = 0) -> None:
+        """Record a command or a link change, after it took effect on the buffer."""
+        record = LinkRecord(time.monotonic(), kind, epoch)
+        self.links.append(record)
+        self.log.note(record)
 
     def _on_message(self, down: agent_pb2.AgentDown) -> None:
         kind = down.WhichOneof("msg")
@@ -175,20 +187,24 @@ class Agent:
             self._on_chunk(down.chunk)
         elif kind == "flush":
             self.buffer.flush(down.flush.epoch)
+            self._note_link("flush", down.flush.epoch)
         elif kind == "step":
             self.gate.grant(down.step.tick)
         elif kind == "reset":
             epoch = down.reset.epoch
             self.buffer.flush(epoch)
+            self._note_link("reset", epoch)
             self._robot_commands.put(lambda: self._reset_to_home(epoch))
             self.gate.wake()
         elif kind == "start":
             self.buffer.clear()
+            self._note_link("start")
             scenario, seed = down.start.scenario, down.start.seed
             self._robot_commands.put(lambda: self._start_episode(scenario, seed))
             self.gate.wake()
         elif kind == "stop":
             self.buffer.clear()
+            self._note_link("stop")
             log.info("stop from orchestrator (%s): holding", down.stop.reason)
 
     def _on_chunk(self, chunk) -> None:
@@ -202,8 +218,10 @@ class Agent:
             log.warning("rejected chunk of epoch %d: %s", chunk.epoch, e)
             self.link.send_report(Report(kind=Report.ACTION_REJECTED, detail=str(e), epoch=chunk.epoch))
             return
-        self.chunks.append(ChunkRecord(time.monotonic(), int(chunk.epoch), int(chunk.observation_seq), skip,
-                                       admission.accepted, admission.reason))
+        record = ChunkRecord(time.monotonic(), int(chunk.epoch), int(chunk.observation_seq), skip,
+                             admission.accepted, admission.reason)
+        self.chunks.append(record)
+        self.log.note(record)
         if not admission.accepted:
             self.chunks_refused += 1
             log.info("chunk of epoch %d refused: %s", chunk.epoch, admission.reason)
@@ -316,11 +334,12 @@ class Agent:
             self.rejected += 1
             self.link.send_report(Report(kind=Report.ACTION_REJECTED, detail=str(e), epoch=self._last_epoch))
             self._apply(self._command)
+            self._hold_began(tick, wake)
             return True
         if step is None:
             self._apply(self._command)
             if self._was_executing:
-                self._was_executing = False
+                self._hold_began(tick, wake)
                 self.link.send_report(Report(kind=Report.BUFFER_EMPTY, epoch=self._last_epoch))
             self.log.append(TickRecord(tick, wake, True, self._last_epoch, -1, -1, tuple(map(float, self._command)),
                                        False))
@@ -329,12 +348,28 @@ class Agent:
         self._command = clamped.command
         self._apply(self._command)
         self._last_epoch = item.epoch
+        self._last_tick = tick
         self._was_executing = True
         with self._seq_lock:
             self._executed_total += 1
         self.log.append(TickRecord(tick, wake, False, item.epoch, item.observation_seq, item.index,
                                    tuple(map(float, self._command)), clamped.limited))
         return False
+
+    def _hold_began(self, tick: int, wake: float) -> None:
+        """Tick ``tick`` (started at ``wake``) is the first to hold since an action ran: record when and why the
+        buffer ran dry, and how long before this tick that was."""
+        if not self._was_executing:
+            return
+        self._was_executing = False
+        dry = self.buffer.dry
+        if dry is None:  # a chunk arrived since this tick found the buffer empty: the hold lasts this tick only
+            return
+        record = HoldRecord(dry.time, dry.cause, self._last_tick, tick, wake, self._last_epoch)
+        self.holds.append(record)
+        self.log.note(record)
+        self.metrics.holds[dry.cause].inc()
+        self.metrics.hold_delay.observe(record.delay)
 
     def _apply(self, command: np.ndarray) -> None:
         try:

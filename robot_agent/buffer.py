@@ -7,11 +7,17 @@ bump, not a scan. Chunks of an epoch below the floor are refused on arrival.
 A chunk answers one observation. By the time it arrives the robot has executed more actions of the previous chunk,
 so the new chunk replaces what is buffered and starts at the action aligned with "now": ``skip`` actions (those
 executed since the observation was captured) are dropped from its head.
+
+The buffer remembers when and why it last ran dry (``dry``): its last action was popped (``exhausted``), a flush
+made what it held stale (``flushed``), or it was cleared while holding actions (``cleared``). The agent compares
+that moment with the tick that first held, which is how "the robot holds within one tick of its buffer running
+dry" is measured.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +43,14 @@ class Admission:
     kind: str = ""  # the refusal as a metric label: "stale_epoch", "out_of_order" or "elapsed"
 
 
+@dataclass(frozen=True)
+class Dry:
+    """The moment the buffer last ran dry (monotonic seconds) and why: ``exhausted``, ``flushed`` or ``cleared``."""
+
+    time: float
+    cause: str
+
+
 class ActionBuffer:
     """Thread-safe buffer holding the remainder of the newest accepted chunk; floor epoch set by flushes.
 
@@ -50,6 +64,17 @@ class ActionBuffer:
         self._chunk_epoch = 0
         self._chunk_seq = 0
         self._next = 0  # index of the next action to pop in the current chunk
+        self._dry: Dry | None = None
+
+    @property
+    def dry(self) -> Dry | None:
+        """When and why the buffer last ran dry; None while it holds actions (or before it ever held any)."""
+        with self._lock:
+            return self._dry
+
+    def _holding(self) -> bool:
+        """Whether actions of a current epoch remain (call with the lock held)."""
+        return self._chunk is not None and self._chunk_epoch >= self._floor and self._next < len(self._chunk)
 
     @property
     def floor_epoch(self) -> int:
@@ -59,11 +84,16 @@ class ActionBuffer:
     def flush(self, epoch: int) -> None:
         """Drop every buffered action of an epoch older than ``epoch`` (a floor bump; never lowers it)."""
         with self._lock:
+            holding = self._holding()
             self._floor = max(self._floor, int(epoch))
+            if holding and not self._holding():
+                self._dry = Dry(time.monotonic(), "flushed")
 
     def clear(self) -> None:
         """Drop everything buffered, whatever its epoch (a new episode, a rejected chunk)."""
         with self._lock:
+            if self._holding():
+                self._dry = Dry(time.monotonic(), "cleared")
             self._chunk = None
             self._next = 0
 
@@ -92,6 +122,7 @@ class ActionBuffer:
             self._chunk_epoch = int(epoch)
             self._chunk_seq = int(observation_seq)
             self._next = int(skip)
+            self._dry = None
             return Admission(True, queued=len(actions) - skip)
 
     def pop(self) -> BufferedAction | None:
@@ -104,6 +135,8 @@ class ActionBuffer:
                 return None
             i = self._next
             self._next += 1
+            if self._next == len(self._chunk):
+                self._dry = Dry(time.monotonic(), "exhausted")
             return BufferedAction(self._chunk[i], self._chunk_epoch, self._chunk_seq, i)
 
     def __len__(self) -> int:

@@ -1,5 +1,12 @@
 """What the agent records of its own run: every tick it executed (``ActionLog`` of ``TickRecord``), every chunk's
-arrival (``ChunkRecord``), and the execute loop's measured periods (``LoopStats``, sent up as ``CONTROL_STATS``)."""
+arrival (``ChunkRecord``), every command and link change that moves its epoch floor or empties its buffer
+(``LinkRecord``), every hold that began (``HoldRecord``), and the execute loop's measured periods (``LoopStats``,
+sent up as ``CONTROL_STATS``).
+
+The JSON-lines file of ``ActionLog`` holds them all, one object a line with its ``type`` (``tick``, ``chunk``,
+``link``, ``hold``); times are ``time.monotonic()`` seconds, which on Linux every process of a host shares, so an
+outside observer (``trisystem eval chaos``) can line them up with its own.
+"""
 
 from __future__ import annotations
 
@@ -28,7 +35,7 @@ class TickRecord:
     clamped: bool
 
     def to_json(self) -> str:
-        d = self.__dict__.copy()
+        d = {"type": "tick", **self.__dict__}
         d["command"] = [round(c, 6) for c in self.command]
         return json.dumps(d)
 
@@ -45,6 +52,43 @@ class ChunkRecord:
     accepted: bool
     reason: str = ""
 
+    def to_json(self) -> str:
+        return json.dumps({"type": "chunk", **self.__dict__})
+
+
+@dataclass(frozen=True)
+class LinkRecord:
+    """A message from the orchestrator other than a chunk or a step (``flush``, ``reset``, ``start``, ``stop``), or
+    the link coming ``up`` or being ``lost``; ``epoch``: the epoch a flush or reset raised the floor to."""
+
+    time: float
+    kind: str
+    epoch: int = 0
+
+    def to_json(self) -> str:
+        return json.dumps({"type": "link", **self.__dict__})
+
+
+@dataclass(frozen=True)
+class HoldRecord:
+    """A hold began: the buffer ran dry at ``dry_time`` for ``cause`` (``robot_agent.buffer.Dry``), and tick
+    ``hold_tick``, which started at ``hold_time``, was the first to hold. ``last_tick`` executed the last action."""
+
+    dry_time: float
+    cause: str
+    last_tick: int
+    hold_tick: int
+    hold_time: float
+    epoch: int  # of the last executed action
+
+    @property
+    def delay(self) -> float:
+        """Seconds from running dry to the first held tick's start."""
+        return self.hold_time - self.dry_time
+
+    def to_json(self) -> str:
+        return json.dumps({"type": "hold", **self.__dict__})
+
 
 class ActionLog:
     """Every tick the agent executed; thread-safe, with an optional JSON-lines file."""
@@ -60,6 +104,12 @@ class ActionLog:
     def append(self, record: TickRecord) -> None:
         with self._lock:
             self._records.append(record)
+            if self._file is not None:
+                self._file.write(record.to_json() + "\n")
+
+    def note(self, record: ChunkRecord | LinkRecord | HoldRecord) -> None:
+        """Write a record other than a tick to the file (the agent keeps those in memory itself)."""
+        with self._lock:
             if self._file is not None:
                 self._file.write(record.to_json() + "\n")
 

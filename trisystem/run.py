@@ -162,6 +162,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--tls-dir", type=Path, default=None,
                         help="mutual TLS on every gRPC link, with the certificates of this `trisystem certs` "
                         "directory (default: plaintext, for loopback only)")
+    parser.add_argument("--agent-log", type=Path, default=None,
+                        help="the agent writes every tick, chunk, flush, link change and hold here as JSON lines "
+                        "(robot_agent.records; `trisystem eval chaos` reads it)")
     if name == "up":
         parser.set_defaults(func=_up)
         return
@@ -178,7 +181,7 @@ def _config(args: argparse.Namespace) -> StackConfig:
                        cerebellum_port=args.cerebellum_port, critic_port=args.critic_port,
                        brain_backend=args.brain_backend,
                        cerebellum_backend=args.cerebellum_backend, critic_backend=args.critic_backend,
-                       robot_id=args.robot_id, tls_dir=args.tls_dir)
+                       robot_id=args.robot_id, tls_dir=args.tls_dir, agent_log=args.agent_log)
 
 
 def _say(line: str) -> None:

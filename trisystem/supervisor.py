@@ -3,7 +3,9 @@
 ``Supervisor.poll()`` is called from the launcher's main loop (children die with the thread that spawned them, see
 ``trisystem.launcher.die_with_parent``). A child that exits is restarted after ``initial_s``; one that exits again
 before it ran ``stable_s`` waits twice as long as the time before, up to ``max_s``, so a child that cannot start
-does not spin. Each exit and restart is reported through ``say`` and counted in ``restarts``.
+does not spin. ``stable_s`` is 10 s, Docker's rule for its restart policies (the compose deployment's): a child that
+served that long was no crash loop, and a server killed once a minute comes back after ``initial_s`` each time.
+Each exit and restart is reported through ``say`` and counted in ``restarts``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ class RestartPolicy:
 
     initial_s: float = 0.5
     max_s: float = 30.0
-    stable_s: float = 60.0  # a child that ran this long before it exited starts again after initial_s
+    stable_s: float = 10.0  # a child that ran this long before it exited starts again after initial_s
 
     def __post_init__(self) -> None:
         if not 0 < self.initial_s <= self.max_s or self.stable_s <= 0:

@@ -89,3 +89,25 @@ def test_bad_arguments() -> None:
         b.put_chunk(np.zeros(14, dtype=np.float32), epoch=1, observation_seq=1)
     with pytest.raises(ValueError, match="skip"):
         b.put_chunk(chunk(5, 0.0), epoch=1, observation_seq=1, skip=-1)
+
+
+def test_remembers_when_and_why_it_ran_dry() -> None:
+    b = ActionBuffer()
+    assert b.dry is None
+    b.put_chunk(chunk(2, 0.0), epoch=1, observation_seq=1)
+    b.pop()
+    assert b.dry is None  # one action left
+    b.pop()
+    assert b.dry is not None and b.dry.cause == "exhausted"
+    b.put_chunk(chunk(5, 0.0), epoch=1, observation_seq=2)
+    assert b.dry is None
+    b.flush(1)  # no newer epoch: nothing went stale
+    assert b.dry is None
+    b.flush(2)
+    assert b.dry.cause == "flushed"
+    flushed = b.dry
+    b.clear()  # already empty: the moment it ran dry stays the flush
+    assert b.dry == flushed
+    b.put_chunk(chunk(5, 0.0), epoch=2, observation_seq=3)
+    b.clear()
+    assert b.dry.cause == "cleared" and b.dry.time >= flushed.time

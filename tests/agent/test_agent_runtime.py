@@ -107,6 +107,19 @@ def test_flush_drops_older_epoch_and_refuses_late_chunks(agent, link_server) -> 
     assert first_new < 200
 
 
+def test_a_flush_begins_a_hold_at_the_next_tick(agent, robot, link_server) -> None:
+    link_server.push(chunk_msg(ramp(200, step=0.001), epoch=1))
+    _wait_for(lambda: len(agent.log.executed()) >= 3, what="epoch 1 running")
+    link_server.push(agent_pb2.AgentDown(flush=agent_pb2.Flush(epoch=2)))
+    _wait_for(lambda: agent.holds, what="a hold")
+    (hold,) = agent.holds
+    flush = next(r for r in agent.links if r.kind == "flush")
+    assert hold.cause == "flushed" and flush.epoch == 2 and hold.dry_time <= flush.time
+    assert hold.hold_tick == hold.last_tick + 1 and 0 <= hold.delay < 0.5
+    assert agent.metrics.holds["flushed"]._value.get() == 1
+    assert agent.metrics.hold_delay._sum.get() == pytest.approx(hold.delay)
+
+
 @pytest.mark.parametrize("actions, match", [
     (np.full((50, 14), np.nan, dtype=np.float32), "NaN or inf"),
     (np.zeros((50, 13), dtype=np.float32), "shape"),
@@ -147,6 +160,9 @@ def test_holds_when_link_lost_and_reconnects(agent, robot, link_server) -> None:
     held = robot.applied_since(n)
     assert all(np.array_equal(a, held[-1]) for a in held[1:])
     assert len(agent.log.executed()) <= n_exec + 1
+    (hold,) = agent.holds
+    assert hold.cause == "cleared" and hold.hold_tick == hold.last_tick + 1
+    assert [r.kind for r in agent.links] == ["up", "lost"] and agent.links[1].time <= hold.hold_time
     link_server.start()  # the orchestrator comes back on the same port
     _wait_for(lambda: link_server.streams >= 2 and agent.link.connected, timeout=10, what="reconnect")
     _wait_for(lambda: len(link_server.of_kind("hello")) == 2, what="second hello")
@@ -207,9 +223,13 @@ def test_log_file(robot, link_server, tmp_path) -> None:
     import json
 
     rows = [json.loads(line) for line in path.read_text().splitlines()]
-    executed = [r for r in rows if not r["held"]]
+    executed = [r for r in rows if r["type"] == "tick" and not r["held"]]
     assert [r["epoch"] for r in executed] == [7, 7, 7]
     assert len(executed[0]["command"]) == 14
+    kinds = {r["type"] for r in rows}
+    assert {"link", "chunk", "hold"} <= kinds  # the link came up, the chunk arrived, and its end began a hold
+    hold = next(r for r in rows if r["type"] == "hold")
+    assert hold["cause"] == "exhausted" and hold["hold_tick"] == hold["last_tick"] + 1
 
 
 def _running_agent(robot, link_server) -> Agent:

@@ -1,7 +1,9 @@
 """``trisystem up`` stopped at any moment leaves no child behind, and supervises its children while it runs.
 
 Real processes on free loopback ports: ``trisystem up`` with the oracle Brain and Critic and the scripted
-Cerebellum, killed with SIGKILL once ready and in the middle of its start-up, and stopped with SIGTERM in start-up.
+Cerebellum, killed with SIGKILL once ready and in the middle of its start-up, stopped with SIGTERM in start-up and
+once ready, and with SIGINT (Ctrl-C) in start-up and once ready. Faults of its children, counted over many kills,
+are in ``test_chaos.py``.
 """
 
 from __future__ import annotations
@@ -144,10 +146,30 @@ def test_sigkill_of_a_ready_up_takes_every_child_and_up_starts_again_at_once(tmp
         _assert_all_gone(up, [*pids.values(), new_pid])
         ports = up.ports
     with trisystem_up(tmp_path, ports) as again:  # the same ports, at once
+        pids = again.children()
         again.read_until(lambda s: "control panel" in s, 150, "control panel")
         again.proc.send_signal(signal.SIGTERM)
         assert again.proc.wait(20) == 0
+        _assert_all_gone(again, list(pids.values()))
         assert "restarts: none" in again.output()
+
+
+@pytest.mark.parametrize("ready", [False, True], ids=["in-start-up", "ready"])
+def test_sigint_stops_every_child_and_up_starts_again_at_once(tmp_path: Path, ready: bool) -> None:
+    with trisystem_up(tmp_path) as up:
+        pids = list(up.children().values())
+        if ready:
+            up.read_until(lambda s: "control panel" in s, 150, "control panel")
+        else:
+            time.sleep(0.5)
+        up.proc.send_signal(signal.SIGINT)  # Ctrl-C
+        assert up.proc.wait(10) == 0
+        _assert_all_gone(up, pids)
+        assert "SIGINT: stopping" in up.output()
+        ports = up.ports
+    if ready:
+        with trisystem_up(tmp_path, ports) as again:  # the same ports, at once
+            again.read_until(lambda s: "control panel" in s, 150, "control panel")
 
 
 def test_sigkill_in_start_up_leaves_no_child(tmp_path: Path) -> None:

@@ -1,11 +1,13 @@
-"""``trisystem eval episodes | table1 | table2``: closed-loop episodes through the stack with any backends, scored
-from the twin's trace records (``closed_loop``, run by ``runner``); the paper's Table 1 (``tables``) and its Left-cup
-ablation (``table2``). The learned models' own ``eval`` commands are presets of ``eval episodes``."""
+"""``trisystem eval episodes | table1 | table2 | chaos``: closed-loop episodes through the stack with any backends,
+scored from the twin's trace records (``closed_loop``, run by ``runner``); the paper's Table 1 (``tables``) and its
+Left-cup ablation (``table2``); faults injected through ``trisystem up`` (``chaos``). The learned models' own
+``eval`` commands are presets of ``eval episodes``."""
 
 from __future__ import annotations
 
 import argparse
 
+from trisystem.evaluation.chaos import register_chaos
 from trisystem.evaluation.runner import add_episode_arguments, run_episodes
 from trisystem.evaluation.table2 import register_table2
 from trisystem.evaluation.tables import register_table1
@@ -30,3 +32,4 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     e.set_defaults(func=_episodes)
     register_table1(sub)
     register_table2(sub)
+    register_chaos(sub)

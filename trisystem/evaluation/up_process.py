@@ -1,0 +1,127 @@
+"""``trisystem up`` as a child process of a harness (``trisystem eval chaos``): what it printed, when each line was
+read, the pid of each of its children as its supervisor restarts them, and a stop that leaves nothing behind.
+
+The lines are read on a thread and stamped with ``time.monotonic()`` on arrival, the clock the agent's records use
+(``robot_agent.records``), so "the supervisor restarted X" lines up with the robot's ticks. ``up`` dies with the
+thread that started it (``die_with_parent``), and its children die with it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from trisystem.launcher import die_with_parent
+
+_SPAWNED = re.compile(r"^trisystem:\s+(\S+)\s+pid (\d+)")
+_RESTARTED = re.compile(r"^trisystem: (\S+) restarted \(restart (\d+), pid (\d+)\)")
+
+
+@dataclass(frozen=True)
+class Line:
+    """One line ``up`` printed and the monotonic second it was read."""
+
+    time: float
+    text: str
+
+
+class UpProcess:
+    """A running ``trisystem up``; ``stop()`` (also on failure) ends it and whatever it left."""
+
+    def __init__(self, args: list[str], env: dict[str, str], cwd: Path) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "trisystem.cli", "up", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, env=env,
+                                     cwd=cwd, preexec_fn=die_with_parent())
+        self._lock = threading.Condition()
+        self.lines: list[Line] = []
+        self.pids: dict[str, int] = {}  # child name -> its current pid
+        self._every_pid: set[int] = set()
+        self._pump = threading.Thread(target=self._read, name="up-stdout", daemon=True)
+        self._pump.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for text in self.proc.stdout:
+            line = Line(time.monotonic(), text.rstrip("\n"))
+            with self._lock:
+                if m := _SPAWNED.match(line.text):
+                    self.pids[m.group(1)] = int(m.group(2))
+                elif m := _RESTARTED.match(line.text):
+                    self.pids[m.group(1)] = int(m.group(3))
+                self._every_pid.update(self.pids.values())
+                self.lines.append(line)
+                self._lock.notify_all()
+        with self._lock:
+            self._lock.notify_all()
+
+    def wait_line(self, pattern: str, *, after: float, timeout: float) -> Line:
+        """The first line read after monotonic second ``after`` that matches ``pattern`` (a regex);
+        ``TimeoutError`` after ``timeout`` seconds or when ``up`` exits first."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while True:
+                for line in self.lines:
+                    if line.time > after and regex.search(line.text):
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    tail = "\n".join(x.text for x in self.lines[-20:])
+                    why = "exited" if self.proc.poll() is not None else f"printed nothing like it in {timeout:.0f} s"
+                    raise TimeoutError(f"trisystem up {why} (waiting for /{pattern}/); its last lines:\n{tail}")
+                self._lock.wait(min(left, 0.5))
+
+    def pid(self, name: str) -> int:
+        """The current pid of child ``name`` as ``up`` last reported it."""
+        with self._lock:
+            return self.pids[name]
+
+    def kill(self, name: str) -> float:
+        """SIGKILL child ``name``; the monotonic second it was sent."""
+        pid = self.pid(name)
+        os.kill(pid, signal.SIGKILL)
+        return time.monotonic()
+
+    def output(self) -> str:
+        """Everything read so far."""
+        with self._lock:
+            return "\n".join(line.text for line in self.lines)
+
+    def stop(self, timeout: float = 20.0) -> list[int]:
+        """SIGTERM ``up`` (SIGKILL after ``timeout``), then SIGKILL any child of it still running; returns the pids
+        it left behind (none, if its stop and ``PR_SET_PDEATHSIG`` work)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._pump.join(5)
+        with self._lock:
+            pids = sorted(self._every_pid)
+        left = [pid for pid in pids if _running_trisystem(pid)]
+        for pid in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        return left
+
+
+def _running_trisystem(pid: int) -> bool:
+    """Whether ``pid`` runs a ``trisystem`` command (a zombie runs nothing and holds no port; a pid the system gave
+    to another program since is left alone)."""
+    proc = Path(f"/proc/{pid}")
+    try:
+        state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        command = (proc / "cmdline").read_bytes()
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state != "Z" and b"trisystem.cli" in command
