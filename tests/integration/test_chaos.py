@@ -20,14 +20,16 @@ from trisystem.evaluation.chaos import SERVERS, ChaosConfig, run_chaos
 
 KILLS = int(os.environ.get("TRISYSTEM_CHAOS_KILLS", "10"))
 ORCHESTRATOR_KILLS = int(os.environ.get("TRISYSTEM_CHAOS_ORCHESTRATOR_KILLS", "5"))
+MAX_S = 1200.0  # the whole run, bounded (5.5 min at the full counts on 2 loaded cores)
 RECOVERY_BOUND_S = 20.0  # restart -> first good answer, on a loaded 2-core machine
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1300)  # above the run's own bound (max_s), which still leaves the figures and cleans up
 def test_killed_servers_and_orchestrator_come_back_and_the_robot_holds_safely(tmp_path: Path) -> None:
     pytest.importorskip("robot_agent.twin.robot", reason="the twin robot is not built yet")
     figures = run_chaos(ChaosConfig(home=tmp_path, kills=KILLS, orchestrator_kills=ORCHESTRATOR_KILLS,
-                                    max_s=1200.0))
+                                    max_s=MAX_S))
     (tmp_path / "figures.json").write_text(json.dumps(figures, indent=2))
     assert figures["error"] is None, figures["error"]
     assert figures["left_behind"] == []
