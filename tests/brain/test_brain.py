@@ -12,13 +12,14 @@ import pytest
 
 from services.brain.backend import BACKENDS
 from services.brain.learned import model as M
-from services.brain.learned.data import episode_moments, runs
+from services.brain.learned.data import build_samples, episode_moments, runs
 from services.brain.learned.decoding import DecodeConfig, plan
 from services.common.backend import NoAnswer, load_backend
+from services.common.learned.tiles import episode_tiles
 from services.common.testing import serve_in_thread
 from trisystem import cli, vocabulary
 from trisystem.codec import observation_to_proto
-from trisystem.dataset.reader import LeRobotDataset
+from trisystem.dataset.reader import LeRobotDataset, open_dataset
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 from trisystem.v1 import brain_pb2, brain_pb2_grpc
 from trisystem.views import CAMERAS
@@ -44,7 +45,7 @@ def _obs(seed: int = 0, truth: PrivilegedTruth | None = None) -> RobotObservatio
 def test_decision_moments_follow_the_segments(recorded: Path) -> None:
     ep = LeRobotDataset(recorded).episode(1)
     cfg = M.BrainTrainConfig(source="gt", window=2)
-    moments = episode_moments(ep, cfg, np.random.default_rng(0))
+    moments = episode_moments(ep, 1, cfg, np.random.default_rng(0))
     segs = runs([str(x) for x in ep.subtask("gt")], VOCAB.terminal)
     assert moments[0].kind == "start" and moments[0].memory == "" and moments[0].target == segs[0][2]
     for m in moments:
@@ -53,6 +54,22 @@ def test_decision_moments_follow_the_segments(recorded: Path) -> None:
             assert m.memory.endswith(" completed")
         if m.kind == "stagnation":
             assert m.memory == VOCAB.memory_stagnation
+
+
+def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:
+    """Trainers read several datasets as one: a moment of the second part must carry the union's episode index,
+    so its image is that episode's frame (Episode.index counts within the part and named the first part's)."""
+    other = tmp_path / "other"
+    assert cli.main(["twin", "collect", "--scenario", "scattered", "--episodes", "1", "--seed-start", "7",
+                     "--max-steps", "30", "--out", str(other), "--no-progress"]) == 0
+    union = open_dataset([recorded, other])
+    first = LeRobotDataset(recorded).num_episodes
+    cfg = M.BrainTrainConfig(source="gt", window=1)
+    s = build_samples(union, [first], cfg, M.TINY, tmp_path / "cache", progress=False)
+    assert {m.episode for m in s.moments} == {first}
+    frames = list(episode_tiles(LeRobotDataset(other), 0, M.TINY))
+    for i, m in enumerate(s.moments):
+        assert np.array_equal(s.tiles[np.array([i])][0], frames[m.frame])
 
 
 def test_train_and_eval_write_their_figures(brain_checkpoint: Path, recorded: Path, tmp_path: Path) -> None:

@@ -63,8 +63,9 @@ def _explicit(ep: Episode, start: int, end: int, base: str) -> str | None:
     return None
 
 
-def episode_moments(ep: Episode, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:
-    """Every sample of one episode."""
+def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:
+    """Every sample of one episode, ``index`` in the dataset (union) it was read from: ``ep.index`` counts within
+    its own part, so it would name another episode's frames."""
     v = vocabulary.load()
     segs = runs([str(x) for x in ep.subtask(config.source)], v.terminal)
     if config.arm_explicit:
@@ -73,16 +74,16 @@ def episode_moments(ep: Episode, config: BrainTrainConfig, rng: np.random.Genera
     if not segs:
         return []
     n, w = ep.length, config.window
-    out = [Moment(ep.index, f, "start", "", segs[0][2]) for f in range(0, min(n, w + 1))]
+    out = [Moment(index, f, "start", "", segs[0][2]) for f in range(0, min(n, w + 1))]
     for k, (s, e, g) in enumerate(segs):
         nxt = segs[k + 1][2] if k + 1 < len(segs) else v.terminal
         accident = bool(ep.anomaly[e - 1])
         kind, memory = ("accident", v.memory_accident) if accident else ("completed", v.completed(g))
-        out += [Moment(ep.index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
+        out += [Moment(index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
         inner = np.arange(s + w, e - w)
         if len(inner) and not accident:
             for f in rng.choice(inner, size=min(config.stagnation_per_segment, len(inner)), replace=False):
-                out.append(Moment(ep.index, int(f), "stagnation", v.memory_stagnation, g))
+                out.append(Moment(index, int(f), "stagnation", v.memory_stagnation, g))
     return out
 
 
@@ -124,7 +125,7 @@ def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: BrainTrainC
     """The samples of ``episodes``, their views decoded once and cached."""
     moments = []
     for e in episodes:
-        moments += episode_moments(ds.episode(e), config, np.random.default_rng([seed, e]))
+        moments += episode_moments(ds.episode(e), e, config, np.random.default_rng([seed, e]))
     if not moments:
         raise ValueError(f"no decision moments in {ds.root} (labels {config.source!r} missing?)")
     frames = sorted({(m.episode, m.frame) for m in moments})

@@ -88,17 +88,7 @@ TINY = Recipe(
     tie_embeddings=False,
     text_init_std=0.08,
 )
-# Three vision stages instead of four: the views are cut 16x rather than 32x, 4x4 tokens per 64-px view where tiny
-# has 2x2. What is left to do is read off the table's state (a cup down, the large bowl on the plate): on the
-# paper set tiny's validation accuracy stalled at 0.78 with the misses all on such moments, its memory read
-# correctly (services/brain/README.md).
-TINY16 = dataclasses.replace(
-    TINY, name="tiny16",
-    vision=dict(depths=(1, 1, 1), embed_dim=(32, 64, 128), num_heads=(1, 2, 4), num_groups=(1, 2, 4),
-                patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
-                patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0, projection_dim=128),
-)
-RECIPES: dict[str, Recipe] = {"tiny": TINY, "tiny16": TINY16}
+RECIPES: dict[str, Recipe] = {"tiny": TINY}
 
 
 def get_recipe(name: str, **overrides: Any) -> Recipe:
