@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -139,8 +140,14 @@ def _set_gains(spec: mujoco.MjSpec) -> None:
             act.forcerange = (-FINGER_FORCE, FINGER_FORCE)
 
 
-def build_spec(config: SceneConfig = SceneConfig()) -> mujoco.MjSpec:
-    """The scene as an editable ``MjSpec`` (the arms-only variant has no objects, table or cameras)."""
+ObjectAdder = Callable[[mujoco.MjSpec], None]
+
+
+def build_spec(config: SceneConfig = SceneConfig(), add_objects: ObjectAdder = tableware.add_objects) -> mujoco.MjSpec:
+    """The scene as an editable ``MjSpec`` (the arms-only variant has no objects, table or cameras).
+
+    ``add_objects`` puts a task's objects into the cell (default: the tableware); another task passes its own.
+    """
     spec = mujoco.MjSpec.from_file(os.path.join(assets_dir(), "bimanual_viperx_transfer_cube.xml"))
     for name in ("box", "table", "midair"):
         spec.delete(spec.body(name))
@@ -170,13 +177,14 @@ def build_spec(config: SceneConfig = SceneConfig()) -> mujoco.MjSpec:
         world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=(3, 3, 0.1), pos=(0, 0, -0.75),
                        rgba=(0.3, 0.3, 0.32, 1))
         world.add_camera(name="cam_high", pos=(0.0, -0.15, 0.7), xyaxes=(1, 0, 0, 0, 0.81, 0.58), fovy=70)
-        tableware.add_objects(spec)
+        add_objects(spec)
     return spec
 
 
-def build_model(config: SceneConfig = SceneConfig()) -> mujoco.MjModel:
-    """Compile the scene."""
-    return build_spec(config).compile()
+def build_model(config: SceneConfig = SceneConfig(),
+                add_objects: ObjectAdder = tableware.add_objects) -> mujoco.MjModel:
+    """Compile the scene (with ``add_objects``' objects, by default the tableware)."""
+    return build_spec(config, add_objects).compile()
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,201 @@
+"""The tidy-desk twin as an environment: the same 14-D action, 50 ms control period and three cameras as the
+tableware twin (``env.TablewareEnv``), with the bag, bottles and tissue laid out by ``tidy_layouts``.
+
+``desk_state`` is the privileged truth the success checks (``tidy_task``) read: the bag's vertex positions, the
+bottles' and tissue's centres and speeds, and where the grippers are.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from robot_agent.robot import RobotSpec  # noqa: E402
+from robot_agent.twin import scene, tidy_desk, tidy_layouts  # noqa: E402
+from robot_agent.twin.env import _release_gl_context, validate_action  # noqa: E402
+from robot_agent.twin.tidy_task import DeskState  # noqa: E402
+from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation  # noqa: E402
+
+SETTLE_S = 0.5  # a crumpled or folded bag needs longer than rigid tableware to come to rest
+
+
+@dataclass
+class TidyEnvConfig:
+    """Options of the tidy-desk twin."""
+
+    image_size: int = 224
+    render: bool = True
+    desk: tidy_desk.TidyDeskConfig = field(default_factory=tidy_desk.TidyDeskConfig)
+    solver: tidy_desk.SolverConfig = field(default_factory=tidy_desk.SolverConfig)
+
+
+def _slide_qpos(model: mujoco.MjModel, bodies: np.ndarray) -> np.ndarray:
+    """(n, 3) qpos addresses of the three slide joints of each flex vertex/node body."""
+    adr = model.jnt_qposadr[model.body_jntadr[bodies]]
+    return adr[:, None] + np.arange(3)[None, :]
+
+
+class TidyDeskEnv:
+    """The MuJoCo twin of the ALOHA cell with a trash bag, two bottles and a tissue."""
+
+    def __init__(self, config: TidyEnvConfig | None = None) -> None:
+        self.config = config or TidyEnvConfig()
+        c = self.config
+        self.model = tidy_desk.build_model(c.desk, c.solver, c.image_size)
+        self.data = mujoco.MjData(self.model)
+        self.idx = scene.Indices.of(self.model)
+        self.spec: RobotSpec = scene.robot_spec(self.model, c.image_size)
+        self.n_substeps = int(round(1.0 / (scene.CONTROL_HZ * scene.PHYSICS_DT)))
+        m = self.model
+        self.mesh = tidy_desk.bag_mesh(c.desk.bag)
+        self.bag_flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tidy_desk.BAG)
+        self.tissue_flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tidy_desk.TISSUE)
+        bag_bodies = m.flex_vertbodyid[m.flex_vertadr[self.bag_flex]:][:m.flex_vertnum[self.bag_flex]]
+        self._bag_qpos = _slide_qpos(m, bag_bodies)
+        self._bag_rest = m.body_pos[bag_bodies].copy()
+        nodes = m.flex_nodebodyid[m.flex_nodeadr[self.tissue_flex]:][:m.flex_nodenum[self.tissue_flex]]
+        self._tissue_qpos = _slide_qpos(m, nodes)
+        self._tissue_dof = m.jnt_dofadr[m.body_jntadr[nodes]][:, None] + np.arange(3)[None, :]
+        self._bottle_qpos = {n: m.joint(f"{n}/free").qposadr[0] for n in tidy_desk.BOTTLES}
+        self._bottle_dof = {n: m.joint(f"{n}/free").dofadr[0] for n in tidy_desk.BOTTLES}
+        self._renderer: mujoco.Renderer | None = None
+        self.layout: tidy_layouts.TidyLayout | None = None
+        self._t0 = 0.0
+        self.steps = 0
+
+    # ---- episode --------------------------------------------------------------------------------------------
+    def reset(self, scenario: str, seed: int) -> RobotObservation:
+        """Lay out ``scenario``'s seeded layout with the arms at home and let the bag settle."""
+        layout = tidy_layouts.generate(scenario, seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self._set_joint_targets(self.spec.home, qpos_too=True)
+        verts = tidy_layouts.bag_vertices(layout, self.config.desk.bag, self.mesh)
+        d.qpos[self._bag_qpos] = verts - self._bag_rest
+        for name, (x, y, yaw) in layout.bottles.items():
+            a = self._bottle_qpos[name]
+            d.qpos[a:a + 3] = (x, y, 0.0005)
+            d.qpos[a + 3:a + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        mujoco.mj_kinematics(m, d)
+        centre = self._tissue_vertices().mean(axis=0)
+        low = self._tissue_vertices()[:, 2].min()
+        shift = np.array([layout.tissue[0], layout.tissue[1], 0.001]) - np.array([centre[0], centre[1], low])
+        d.qpos[self._tissue_qpos] += shift
+        mujoco.mj_forward(m, d)
+        for _ in range(int(SETTLE_S / scene.PHYSICS_DT)):
+            mujoco.mj_step(m, d)
+        self.layout = layout
+        self._t0 = float(d.time)
+        self.steps = 0
+        return self.observe()
+
+    @property
+    def sim_time(self) -> float:
+        """Seconds since the episode's start."""
+        return float(self.data.time - self._t0)
+
+    def _set_joint_targets(self, action: np.ndarray, qpos_too: bool = False) -> None:
+        d, idx = self.data, self.idx
+        for k, arm in enumerate(scene.ARMS):
+            a = action[7 * k:7 * k + 7]
+            d.ctrl[idx.arm_ctrl[arm]] = a[:6]
+            f = scene.gripper_to_finger(a[6])
+            d.ctrl[idx.finger_ctrl[arm][0]] = f
+            d.ctrl[idx.finger_ctrl[arm][1]] = -f
+            if qpos_too:
+                d.qpos[idx.arm_qpos[arm]] = a[:6]
+                d.qpos[idx.finger_qpos[arm][0]] = f
+                d.qpos[idx.finger_qpos[arm][1]] = -f
+
+    def step(self, action: np.ndarray) -> None:
+        """Hold joint-position target ``action`` (14,) for one control period (50 ms); targets are clipped to the
+        joint limits. ``ValueError`` (nothing changes) for a wrong shape or dtype, NaN or inf."""
+        if self.layout is None:
+            raise RuntimeError("reset(scenario, seed) before step()")
+        a = np.clip(validate_action(action, self.spec), self.spec.lower, self.spec.upper)
+        self._set_joint_targets(a)
+        for _ in range(self.n_substeps):
+            mujoco.mj_step(self.model, self.data)
+        self.steps += 1
+
+    # ---- observation -------------------------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        """The 14-D proprio state (float32)."""
+        d, idx = self.data, self.idx
+        out = np.empty(14, dtype=np.float32)
+        for k, arm in enumerate(scene.ARMS):
+            out[7 * k:7 * k + 6] = d.qpos[idx.arm_qpos[arm]]
+            out[7 * k + 6] = scene.finger_to_gripper(d.qpos[idx.finger_qpos[arm][0]])
+        return out
+
+    def bag_vertices(self) -> np.ndarray:
+        """(n, 3) world positions of the bag's vertices (``self.mesh`` numbers them)."""
+        m = self.model
+        a = m.flex_vertadr[self.bag_flex]
+        return self.data.flexvert_xpos[a:a + m.flex_vertnum[self.bag_flex]].copy()
+
+    def _tissue_vertices(self) -> np.ndarray:
+        m = self.model
+        a = m.flex_vertadr[self.tissue_flex]
+        return self.data.flexvert_xpos[a:a + m.flex_vertnum[self.tissue_flex]].copy()
+
+    def desk_state(self) -> DeskState:
+        """The privileged truth of the task now."""
+        d = self.data
+        centres, speeds = {}, {}
+        for n in tidy_desk.BOTTLES:
+            body = self.model.body(n).id
+            centres[n] = d.xipos[body].copy()
+            speeds[n] = float(np.linalg.norm(d.qvel[self._bottle_dof[n]:self._bottle_dof[n] + 3]))
+        tv = self._tissue_vertices()
+        centres[tidy_desk.TISSUE] = tv.mean(axis=0)
+        speeds[tidy_desk.TISSUE] = float(np.linalg.norm(d.qvel[self._tissue_dof].mean(axis=0)))
+        grippers = {arm: d.site(f"{arm}_grasp").xpos.copy() for arm in scene.ARMS}
+        return DeskState(bag=self.bag_vertices(), centres=centres, speeds=speeds, grippers=grippers,
+                         tissue_extent=np.ptp(tv, axis=0))
+
+    def truth(self) -> PrivilegedTruth:
+        """Object poses for the runtime's privileged block (the bag and tissue by their centroids)."""
+        d = self.data
+        objects = [ObjectPose(tidy_desk.BAG, tuple(float(v) for v in self.bag_vertices().mean(axis=0)),
+                              (1.0, 0.0, 0.0, 0.0))]
+        for n in tidy_desk.BOTTLES:
+            a = self._bottle_qpos[n]
+            objects.append(ObjectPose(n, tuple(float(v) for v in d.qpos[a:a + 3]),
+                                      tuple(float(v) for v in d.qpos[a + 3:a + 7])))
+        objects.append(ObjectPose(tidy_desk.TISSUE, tuple(float(v) for v in self._tissue_vertices().mean(axis=0)),
+                                  (1.0, 0.0, 0.0, 0.0)))
+        return PrivilegedTruth(scenario=self.layout.scenario if self.layout else "", objects=tuple(objects),
+                               sim_time=self.sim_time)
+
+    def render(self, data: mujoco.MjData | None = None) -> dict[str, np.ndarray]:
+        """The three camera frames (H x W x 3 uint8) of ``data`` (default: the live simulation state)."""
+        if self._renderer is None:
+            s = self.config.image_size
+            self._renderer = mujoco.Renderer(self.model, s, s)
+        out = {}
+        try:
+            for cam in self.spec.cameras:
+                self._renderer.update_scene(self.data if data is None else data, camera=cam)
+                out[cam] = self._renderer.render().copy()
+        finally:
+            _release_gl_context()
+        return out
+
+    def observe(self) -> RobotObservation:
+        """Camera frames (if rendering is on), proprio state and privileged object poses."""
+        images = self.render() if self.config.render else {}
+        return RobotObservation(images=images, state=self.state(), privileged=self.truth())
+
+    def close(self) -> None:
+        """Free the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+            _release_gl_context()
