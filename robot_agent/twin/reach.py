@@ -61,3 +61,16 @@ class Reacher:
             a[7 * k + 6] = g0 + s * (gripper - g0)
             out.append(a)
         return out
+
+    @staticmethod
+    def grip(state: np.ndarray, arm: str, gripper: float, steps: int) -> list[np.ndarray]:
+        """``steps`` joint targets that hold ``arm`` where ``state`` has it and ramp its gripper to ``gripper``."""
+        state = np.asarray(state, dtype=np.float64)
+        k = scene.ARMS.index(arm)
+        g0 = float(state[7 * k + 6])
+        out = []
+        for i in range(1, steps + 1):
+            a = state.copy()
+            a[7 * k + 6] = g0 + i / steps * (gripper - g0)
+            out.append(a)
+        return out

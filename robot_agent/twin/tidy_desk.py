@@ -61,6 +61,7 @@ class BagConfig:
     poisson: float = 0.3
     thickness: float = 5e-4
     damping: float = 2e-3
+    elastic2d: str = "both"  # MuJoCo's shell model: stretching and bending
     selfcollide: str = "sap"
     friction: float = 1.0
     rgba: tuple[float, float, float, float] = (0.12, 0.13, 0.16, 1.0)
@@ -171,7 +172,7 @@ def _bag_xml(c: BagConfig, mesh: BagMesh) -> str:
   <contact selfcollide="{c.selfcollide}" internal="false" condim="3" priority="1" friction="{c.friction} 0.005 0.0001"
            contype="{FLEX_BIT}" conaffinity="{FLEX_BIT | DESK_BIT}" solref="0.005 1"
            solimp="0.95 0.99 0.001 0.5 2"/>
-  <elasticity young="{c.young}" poisson="{c.poisson}" thickness="{c.thickness}" elastic2d="both"
+  <elasticity young="{c.young}" poisson="{c.poisson}" thickness="{c.thickness}" elastic2d="{c.elastic2d}"
               damping="{c.damping}"/>
 </flexcomp>"""
 
@@ -279,11 +280,14 @@ def add_objects(spec: mujoco.MjSpec, config: TidyDeskConfig = TidyDeskConfig()) 
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """Solver settings of the tidy-desk scene. CG: with the bag's self-contacts it solves a step in about a
-    quarter of Newton's time at the same accuracy on this scene (measured; see the twin README)."""
+    """Solver settings of the tidy-desk scene, chosen by measurement (the twin README's table): CG solves a step
+    with the bag's self-contacts in well under half of Newton's time, and a 2.5 ms step (20 per control period,
+    the tableware's is 2 ms) buys the last third needed for real time with the cameras rendered; the arms, the
+    pinch that opens the bag and the bottle and tissue grasps behave the same at both steps."""
 
     solver: str = "CG"
     iterations: int = 100
+    timestep: float = 0.0025  # s; the control period (50 ms) must be a whole number of them
 
 
 def build_spec(config: TidyDeskConfig = TidyDeskConfig(), solver: SolverConfig = SolverConfig(),
@@ -294,6 +298,7 @@ def build_spec(config: TidyDeskConfig = TidyDeskConfig(), solver: SolverConfig =
     spec = scene.build_spec(scene.SceneConfig(image_size=image_size), lambda s: add_objects(s, config))
     spec.option.solver = getattr(mujoco.mjtSolver, f"mjSOL_{solver.solver.upper()}")
     spec.option.iterations = solver.iterations
+    spec.option.timestep = solver.timestep
     return spec
 
 

@@ -22,7 +22,7 @@ from robot_agent.twin.env import _release_gl_context, validate_action  # noqa: E
 from robot_agent.twin.tidy_task import DeskState  # noqa: E402
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation  # noqa: E402
 
-SETTLE_S = 0.5  # a crumpled or folded bag needs longer than rigid tableware to come to rest
+SETTLE_S = 1.0  # the bag needs longer than rigid tableware to come to rest (a mouth corner curls up at ~0.8 s)
 
 
 @dataclass
@@ -51,7 +51,7 @@ class TidyDeskEnv:
         self.data = mujoco.MjData(self.model)
         self.idx = scene.Indices.of(self.model)
         self.spec: RobotSpec = scene.robot_spec(self.model, c.image_size)
-        self.n_substeps = int(round(1.0 / (scene.CONTROL_HZ * scene.PHYSICS_DT)))
+        self.n_substeps = int(round(1.0 / (scene.CONTROL_HZ * c.solver.timestep)))
         m = self.model
         self.mesh = tidy_desk.bag_mesh(c.desk.bag)
         self.bag_flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tidy_desk.BAG)
@@ -72,7 +72,7 @@ class TidyDeskEnv:
     # ---- episode --------------------------------------------------------------------------------------------
     def reset(self, scenario: str, seed: int) -> RobotObservation:
         """Lay out ``scenario``'s seeded layout with the arms at home and let the bag settle."""
-        layout = tidy_layouts.generate(scenario, seed)
+        layout = tidy_layouts.generate(scenario, seed, self.config.desk.bag)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         self._set_joint_targets(self.spec.home, qpos_too=True)
@@ -88,7 +88,7 @@ class TidyDeskEnv:
         shift = np.array([layout.tissue[0], layout.tissue[1], 0.001]) - np.array([centre[0], centre[1], low])
         d.qpos[self._tissue_qpos] += shift
         mujoco.mj_forward(m, d)
-        for _ in range(int(SETTLE_S / scene.PHYSICS_DT)):
+        for _ in range(int(SETTLE_S / self.config.solver.timestep)):
             mujoco.mj_step(m, d)
         self.layout = layout
         self._t0 = float(d.time)

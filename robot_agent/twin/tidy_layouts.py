@@ -15,11 +15,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_agent.twin import geometry
-from robot_agent.twin.tidy_desk import BOTTLES, BagConfig, BagMesh
+from robot_agent.twin.tidy_desk import BOTTLES, BagConfig, BagMesh, BottleShape, TissueConfig
 from trisystem import vocabulary
 
 SCENARIOS = vocabulary.load("tidy_desk").scenarios  # the task file's order: each layout is seeded from its index
 BAG_CENTRE = (0.0, 0.34)  # m, jittered per seed
+CLEARANCE = 0.02  # m between the flat bag's footprint and a bottle or the tissue
+BOTTLE_RADIUS = BottleShape().radius
+TISSUE_RADIUS = TissueConfig().radius * (1 + TissueConfig().jitter)
 FOLD_AT = 0.6  # the sealed end's share of the length that a fold lays over the rest (past half: it overhangs)
 
 
@@ -36,8 +39,22 @@ class TidyLayout:
     wrinkle_seed: int = 0
 
 
-def generate(scenario: str, seed: int) -> TidyLayout:
-    """The layout of ``scenario`` for ``seed``; ``ValueError`` for an unknown scenario or a negative seed."""
+def _clear_of_bag(xy: tuple[float, float], bag: tuple[float, float, float], c: BagConfig, margin: float) -> bool:
+    """Whether ``xy`` lies at least ``margin`` outside the flat bag's footprint (lip included)."""
+    x, y, heading = bag
+    yaw = heading - math.pi / 2
+    dx, dy = xy[0] - x, xy[1] - y
+    u = math.cos(yaw) * dx + math.sin(yaw) * dy  # across the bag
+    v = -math.sin(yaw) * dx + math.cos(yaw) * dy  # along it, toward the mouth
+    inside_u = abs(u) < c.width / 2 + margin
+    inside_v = -c.length / 2 - margin < v < c.length / 2 + c.lip + margin
+    return not (inside_u and inside_v)
+
+
+def generate(scenario: str, seed: int, bag_config: BagConfig | None = None) -> TidyLayout:
+    """The layout of ``scenario`` for ``seed`` (objects kept clear of a bag of ``bag_config``, default the default
+    bag); ``ValueError`` for an unknown scenario or a negative seed."""
+    bag_config = bag_config or BagConfig()
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {SCENARIOS}")
     if int(seed) != seed or seed < 0:
@@ -46,16 +63,22 @@ def generate(scenario: str, seed: int) -> TidyLayout:
     bx = BAG_CENTRE[0] + rng.uniform(-0.03, 0.03)
     by = BAG_CENTRE[1] + rng.uniform(-0.02, 0.02)
     heading = -math.pi / 2 + rng.uniform(-0.25, 0.25)  # mouth toward the robot (-y), give or take 15°
-    bottles = {}
+    bag = (bx, by, heading)
+    bottles: dict[str, tuple[float, float, float]] = {}
     for name, side in zip(BOTTLES, (-1.0, 1.0), strict=True):
-        x = side * rng.uniform(0.22, 0.32)
-        y = rng.uniform(0.26, 0.40)
-        bottles[name] = (x, y, rng.uniform(-math.pi, math.pi))
-    tside = float(rng.choice([-1.0, 1.0]))
-    tissue = (tside * rng.uniform(0.14, 0.2), rng.uniform(0.17, 0.21))
+        while name not in bottles:
+            xy = (side * rng.uniform(0.2, 0.32), rng.uniform(0.26, 0.40))
+            if _clear_of_bag(xy, bag, bag_config, CLEARANCE + BOTTLE_RADIUS):
+                bottles[name] = (*xy, rng.uniform(-math.pi, math.pi))
+    tissue = None
+    while tissue is None:
+        xy = (float(rng.choice([-1.0, 1.0])) * rng.uniform(0.12, 0.22), rng.uniform(0.15, 0.2))
+        if _clear_of_bag(xy, bag, bag_config, CLEARANCE + TISSUE_RADIUS):
+            tissue = xy
     for xy in (*[b[:2] for b in bottles.values()], tissue, (bx, by)):
-        assert geometry.reachable_by_any(np.array(xy)), xy
-    return TidyLayout(scenario=scenario, seed=int(seed), bag=(bx, by, heading), bottles=bottles, tissue=tissue,
+        if not geometry.reachable_by_any(np.array(xy)):
+            raise RuntimeError(f"{scenario} layout {seed} puts an object out of reach at {xy}")
+    return TidyLayout(scenario=scenario, seed=int(seed), bag=bag, bottles=bottles, tissue=tissue,
                       wrinkle_seed=int(rng.integers(0, 2**31 - 1)))
 
 
@@ -71,13 +94,17 @@ def bag_vertices(layout: TidyLayout, c: BagConfig, mesh: BagMesh) -> np.ndarray:
         p[:, 2] += 0.012 * (1 + np.sin(p[:, 0] / 0.035 + phase[0]) * np.cos(p[:, 1] / 0.045 + phase[1]))
         p[:, :2] += rng.normal(0.0, 0.006, size=(len(p), 2))
     elif layout.scenario == "folded":
-        # the sealed end flipped over a crease across the bag: y -> 2 y_f - y, layers stacked upside down
+        # the sealed end flipped over a crease across the bag (FOLD_AT lies on a mesh row): y -> 2 y_f - y, the
+        # flap's layers upside down on the bag's (and its lip's) top face, the crease rows rounded between them
         yf = FOLD_AT * c.length - c.length / 2
-        flap = p[:, 1] < yf
+        flap = p[:, 1] < yf - 1e-9
+        crease = np.abs(p[:, 1] - yf) < 1e-9
+        stack = 4 * c.radius + c.gap  # the flap's lower face on the bag's upper face
         p[flap, 1] = 2 * yf - p[flap, 1]
-        over_bag = p[:, 1] <= c.length / 2
-        lift = np.where(over_bag, 4 * c.radius + c.gap, 0.0)
-        p[flap, 2] = lift[flap] + (c.gap - p[flap, 2])
+        on_bag = p[:, 1] <= c.length / 2 + c.lip
+        p[flap, 2] = np.where(on_bag[flap], stack, 0.0) + (c.gap - p[flap, 2])
+        p[crease, 1] -= 0.5 * stack - p[crease, 2]  # the outer (bottom) layer bulges out furthest
+        p[crease, 2] += 0.5 * stack
     p[:, 2] += c.radius + 0.0005
     x, y, heading = layout.bag
     yaw = heading - math.pi / 2  # the bag frame's +y is the mouth's direction

@@ -1,7 +1,7 @@
 """Tidy up the desk: the scene (bag, bottles, tissue in the ALOHA cell), its layouts, its physics and its checks.
 
-The bag-opening test pulls the mouth's top edge up with an external force on its vertices: the scripted expert
-for this task does not exist yet, and a top-down pinch of the flat top layer did not take it (see the twin README).
+The bag is opened, and the bottle and tissue picked, by the scripted motions of ``tidy_expert`` on the real arms
+(the expert's subtask planner does not exist yet); every grasp holds by friction.
 """
 
 from __future__ import annotations
@@ -12,10 +12,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from robot_agent.twin import rotations, scene, tidy_desk, tidy_layouts, tidy_task
+from robot_agent.twin import kinematics, rotations, scene, tidy_desk, tidy_expert, tidy_layouts, tidy_task
 from robot_agent.twin.reach import Reacher
 from robot_agent.twin.tidy_env import TidyDeskEnv, TidyEnvConfig
 from robot_agent.twin.tidy_task import DeskState
+
+
+@pytest.fixture(scope="module")
+def reach() -> Reacher:
+    return Reacher()
 
 
 @pytest.fixture(scope="module")
@@ -28,11 +33,6 @@ def env() -> TidyDeskEnv:
 def _settle(env: TidyDeskEnv, seconds: float) -> None:
     for _ in range(int(round(seconds * scene.CONTROL_HZ))):
         env.step(env.spec.home)
-
-
-def _vertex_bodies(env: TidyDeskEnv, ids: np.ndarray) -> np.ndarray:
-    m = env.model
-    return m.flex_vertbodyid[m.flex_vertadr[env.bag_flex] + np.asarray(ids)]
 
 
 def _inflate(env: TidyDeskEnv, height: float) -> None:
@@ -78,31 +78,58 @@ def test_each_layout_settles_on_the_desk_with_the_mouth_shut(env: TidyDeskEnv, s
     env.reset(scenario, 0)
     s = env.desk_state()
     assert s.bag[:, 2].min() > 0.0  # on the desk, not sunk into it
-    assert s.bag[:, 2].max() < 0.08
+    # at rest: nothing moves more than a few millimetres in the next half second
+    _settle(env, 0.5)
+    assert np.abs(env.bag_vertices() - s.bag).max() < 0.005
     assert not tidy_task.mouth_open(s.bag, env.mesh)
     assert not any(tidy_task.goal_checks(s, env.mesh).values())
-    if scenario == "folded":  # the flap lies on the bag: layers stacked up to a few centimetres
-        assert s.bag[:, 2].max() > 3 * env.config.desk.bag.radius
+    height = s.bag[:, 2].max()
+    if scenario == "flat":  # flat but for a mouth corner that curls up a couple of centimetres
+        assert height < 0.035
+    else:  # wrinkled, or folded with the flap over the bag and the crease standing up (see the twin README)
+        assert 0.02 < height < 0.15
 
 
 # ---- physics ---------------------------------------------------------------------------------------------------
-def test_bag_mouth_opens_when_its_top_edge_is_pulled_up_by_an_external_force(env: TidyDeskEnv) -> None:
-    """Not the expert's motion (it does not exist yet): 0.02 N up on each inner vertex of the top edge (in all a
-    fifth of the bag's weight) for 0.6 s."""
+def test_bag_opens_under_the_scripted_pinch_and_stays_open_while_held(env: TidyDeskEnv, reach: Reacher) -> None:
     env.reset("flat", 0)
-    edge = env.mesh.mouth_top[1:-1]
-    bodies = _vertex_bodies(env, edge)
-    env.data.xfrc_applied[bodies, 2] = 0.02
-    try:
-        _settle(env, 0.6)
-        s = env.desk_state()
-        assert tidy_task.mouth_gap(s.bag, env.mesh) >= tidy_task.MOUTH_GAP_OPEN
-        assert tidy_task.mouth_open(s.bag, env.mesh)
-    finally:
-        env.data.xfrc_applied[bodies] = 0.0
-    # let go: it falls shut again
-    _settle(env, 1.0)
+    acts = tidy_expert.open_bag(reach, env.state(), env.bag_vertices(), env.mesh, env.layout.bag[2])
+    for a in acts:
+        env.step(a)
+    for a in [acts[-1]] * 20:  # hold for 1 s
+        env.step(a)
+    s = env.desk_state()
+    assert tidy_task.mouth_open(s.bag, env.mesh)
+    assert s.bag[env.mesh.mouth_bottom[1:-1], 2].max() < 0.03  # the bottom layer stayed on the desk
+    edge = s.bag[env.mesh.mouth_top[len(env.mesh.mouth_top) // 2]]
+    assert np.linalg.norm(edge - env.data.site("left_grasp").xpos) < 0.04  # the pinch holds the film
+    # let go: the bag falls shut
+    release = reach.grip(acts[-1], "left", 1.0, 6)
+    for a in release + [release[-1]] * 14:
+        env.step(a)
     assert not tidy_task.mouth_open(env.desk_state().bag, env.mesh)
+
+
+@pytest.mark.parametrize("name", [*tidy_desk.BOTTLES, tidy_desk.TISSUE])
+def test_bottles_and_tissue_are_picked_and_held_by_friction(env: TidyDeskEnv, reach: Reacher, name: str) -> None:
+    env.reset("flat", 1)
+    if name == tidy_desk.TISSUE:
+        grasp = env.desk_state().centres[name].copy()
+        grasp[2] = tidy_expert.FINGERTIP_BELOW_SITE + 0.004  # fingertips 4 mm above the desk
+    else:
+        a = env._bottle_qpos[name]
+        grasp = tidy_expert.bottle_grasp(env.data.qpos[a:a + 3], env.config.desk.bottle)
+    arm = "right" if grasp[0] > 0 else "left"
+    acts = tidy_expert.pick(reach, env.state(), grasp, arm, lift=0.1)
+    for a in acts:
+        env.step(a)
+    start = env.desk_state().centres[name] - kinematics.grasp_frames(env.state())[arm].position
+    for a in [acts[-1]] * 20:
+        env.step(a)
+    s = env.desk_state()
+    assert s.centres[name][2] > 0.07  # off the desk
+    slip = s.centres[name] - kinematics.grasp_frames(env.state())[arm].position - start
+    assert np.linalg.norm(slip) < 0.004  # under 4 mm in 1 s
 
 
 def test_bottle_placed_inside_the_bag_stays_inside(env: TidyDeskEnv) -> None:
@@ -128,20 +155,20 @@ def test_bottle_placed_inside_the_bag_stays_inside(env: TidyDeskEnv) -> None:
     assert tidy_task.goal_checks(env.desk_state(), env.mesh)["bottle_1"]
 
 
-def test_tissue_squashes_under_a_pressing_finger_and_springs_back(env: TidyDeskEnv) -> None:
+def test_tissue_squashes_under_a_pressing_finger_and_springs_back(env: TidyDeskEnv, reach: Reacher) -> None:
     env.reset("flat", 0)
-    reach = Reacher()
     before = env.desk_state().tissue_extent[2]
     c = env.desk_state().centres[tidy_desk.TISSUE]
+    arm = "right" if c[0] > 0 else "left"
     down = rotations.top_down(0.0)
-    for a in reach.move(env.state(), "left", c + np.array([0, 0, 0.09]), down, 0.0, 0.3):
+    for a in reach.move(env.state(), arm, c + np.array([0, 0, 0.09]), down, 0.0, 0.3):
         env.step(a)
     press = c + np.array([0.0, 0.0, 0.024 + before / 2 - 0.012])  # fingertips 12 mm into the tissue's top
-    for a in reach.move(env.state(), "left", press, down, 0.0, 0.05):
+    for a in reach.move(env.state(), arm, press, down, 0.0, 0.05):
         env.step(a)
     squashed = env.desk_state().tissue_extent[2]
     assert squashed < 0.8 * before
-    for a in reach.move(env.state(), "left", c + np.array([0, 0, 0.12]), down, 0.0, 0.1):
+    for a in reach.move(env.state(), arm, c + np.array([0, 0, 0.12]), down, 0.0, 0.1):
         env.step(a)
     _settle(env, 0.5)
     assert env.desk_state().tissue_extent[2] > squashed + 0.3 * (before - squashed)
