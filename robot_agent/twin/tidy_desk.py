@@ -22,15 +22,16 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from robot_agent.twin import scene
+
 BAG = "bag"
 BOTTLES = ("bottle_a", "bottle_b")
 TISSUE = "tissue"
-OBJECTS = (BAG, *BOTTLES, TISSUE)
-RIGID_OBJECTS = BOTTLES
 
-# Contact bits. Every stock geom (arms, table, floor) has contype = conaffinity = 1. The flexes are of type bit 1
-# and take bits 1 and 2, so they miss the table box; the arms' and bottles' geoms add bit 1 to their affinity, so
-# they touch the flexes; the desk plane is of type bit 2 only, so it touches the flexes and nothing else.
+# Contact bits. Every stock geom (arms, table, floor) has contype = conaffinity = 1. The flexes have contype
+# FLEX_BIT and conaffinity FLEX_BIT | DESK_BIT, so they miss the table box; the arms' and bottles' geoms add
+# FLEX_BIT to their affinity, so they touch the flexes; the desk plane has DESK_BIT only, so it touches the flexes
+# and nothing else.
 FLEX_BIT = 2
 DESK_BIT = 4
 
@@ -238,7 +239,6 @@ def _add_bottle(spec: mujoco.MjSpec, name: str, b: BottleShape) -> None:
     body = spec.worldbody.add_body(name=name, pos=(0, 0, 0.2))
     body.add_freejoint(name=f"{name}/free")
     common = {"condim": 4, "friction": _FRICTION, "solref": _SOLREF, "solimp": _SOLIMP}
-    z = 0.0
     body.add_geom(name=f"{name}/body", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=(b.radius, b.body_height / 2, 0),
                   pos=(0, 0, b.body_height / 2), rgba=b.rgba, **common)
     z = b.body_height
@@ -293,8 +293,6 @@ class SolverConfig:
 def build_spec(config: TidyDeskConfig = TidyDeskConfig(), solver: SolverConfig = SolverConfig(),
                image_size: int = 224) -> mujoco.MjSpec:
     """The ALOHA cell of ``scene`` with the tidy-desk objects instead of the tableware."""
-    from robot_agent.twin import scene
-
     spec = scene.build_spec(scene.SceneConfig(image_size=image_size), lambda s: add_objects(s, config))
     spec.option.solver = getattr(mujoco.mjtSolver, f"mjSOL_{solver.solver.upper()}")
     spec.option.iterations = solver.iterations

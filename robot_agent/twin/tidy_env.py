@@ -41,6 +41,12 @@ def _slide_qpos(model: mujoco.MjModel, bodies: np.ndarray) -> np.ndarray:
     return adr[:, None] + np.arange(3)[None, :]
 
 
+def _slide_dof(model: mujoco.MjModel, bodies: np.ndarray) -> np.ndarray:
+    """(n, 3) dof addresses of the same joints."""
+    adr = model.jnt_dofadr[model.body_jntadr[bodies]]
+    return adr[:, None] + np.arange(3)[None, :]
+
+
 class TidyDeskEnv:
     """The MuJoCo twin of the ALOHA cell with a trash bag, two bottles and a tissue."""
 
@@ -58,10 +64,11 @@ class TidyDeskEnv:
         self.tissue_flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tidy_desk.TISSUE)
         bag_bodies = m.flex_vertbodyid[m.flex_vertadr[self.bag_flex]:][:m.flex_vertnum[self.bag_flex]]
         self._bag_qpos = _slide_qpos(m, bag_bodies)
+        self._bag_dof = _slide_dof(m, bag_bodies)
         self._bag_rest = m.body_pos[bag_bodies].copy()
         nodes = m.flex_nodebodyid[m.flex_nodeadr[self.tissue_flex]:][:m.flex_nodenum[self.tissue_flex]]
         self._tissue_qpos = _slide_qpos(m, nodes)
-        self._tissue_dof = m.jnt_dofadr[m.body_jntadr[nodes]][:, None] + np.arange(3)[None, :]
+        self._tissue_dof = _slide_dof(m, nodes)
         self._bottle_qpos = {n: m.joint(f"{n}/free").qposadr[0] for n in tidy_desk.BOTTLES}
         self._bottle_dof = {n: m.joint(f"{n}/free").dofadr[0] for n in tidy_desk.BOTTLES}
         self._renderer: mujoco.Renderer | None = None
@@ -139,6 +146,24 @@ class TidyDeskEnv:
         m = self.model
         a = m.flex_vertadr[self.bag_flex]
         return self.data.flexvert_xpos[a:a + m.flex_vertnum[self.bag_flex]].copy()
+
+    def set_bag_vertices(self, points: np.ndarray) -> None:
+        """Put the bag's vertices at ``points`` (n, 3) at rest (to construct a state; not an action)."""
+        self.data.qpos[self._bag_qpos] = np.asarray(points) - self._bag_rest
+        self.data.qvel[self._bag_dof] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def bottle_pose(self, name: str) -> np.ndarray:
+        """(x, y, z, qw, qx, qy, qz) of a bottle's body frame (its bottom centre)."""
+        a = self._bottle_qpos[name]
+        return self.data.qpos[a:a + 7].copy()
+
+    def set_bottle_pose(self, name: str, pose: np.ndarray) -> None:
+        """Put a bottle at ``pose`` (as ``bottle_pose``) at rest (to construct a state; not an action)."""
+        a, v = self._bottle_qpos[name], self._bottle_dof[name]
+        self.data.qpos[a:a + 7] = pose
+        self.data.qvel[v:v + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
 
     def _tissue_vertices(self) -> np.ndarray:
         m = self.model

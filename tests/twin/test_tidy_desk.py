@@ -40,9 +40,9 @@ def _inflate(env: TidyDeskEnv, height: float) -> None:
     mesh, c = env.mesh, env.config.desk.bag
     top = np.setdiff1d(mesh.top.ravel(), mesh.bottom.ravel())
     p = mesh.points[top]
-    bump = height * np.cos(math.pi * p[:, 0] / c.width) * np.sin(0.5 * math.pi * p[:, 1] / c.length)
-    env.data.qpos[env._bag_qpos[top, 2]] += bump
-    mujoco.mj_forward(env.model, env.data)
+    bag = env.bag_vertices()
+    bag[top, 2] += height * np.cos(math.pi * p[:, 0] / c.width) * np.sin(0.5 * math.pi * p[:, 1] / c.length)
+    env.set_bag_vertices(bag)
 
 
 # ---- the scene -------------------------------------------------------------------------------------------------
@@ -117,8 +117,7 @@ def test_bottles_and_tissue_are_picked_and_held_by_friction(env: TidyDeskEnv, re
         grasp = env.desk_state().centres[name].copy()
         grasp[2] = tidy_expert.FINGERTIP_BELOW_SITE + 0.004  # fingertips 4 mm above the desk
     else:
-        a = env._bottle_qpos[name]
-        grasp = tidy_expert.bottle_grasp(env.data.qpos[a:a + 3], env.config.desk.bottle)
+        grasp = tidy_expert.bottle_grasp(env.bottle_pose(name)[:3], env.config.desk.bottle)
     arm = "right" if grasp[0] > 0 else "left"
     acts = tidy_expert.pick(reach, env.state(), grasp, arm, lift=0.1)
     for a in acts:
@@ -139,14 +138,10 @@ def test_bottle_placed_inside_the_bag_stays_inside(env: TidyDeskEnv) -> None:
     centre = bag[env.mesh.bottom[1:-1, 1:-1].ravel()].mean(axis=0)
     heading = env.layout.bag[2]
     # the bottle lies along the bag's length, its centre over the bag's middle
-    a = env._bottle_qpos["bottle_a"]
     axis = np.array([math.cos(heading), math.sin(heading), 0.0])
-    env.data.qpos[a:a + 3] = centre + np.array([0, 0, 0.032]) - 0.07 * axis
     lay = np.zeros(4)
     mujoco.mju_axisAngle2Quat(lay, np.cross([0.0, 0.0, 1.0], axis), math.pi / 2)
-    env.data.qpos[a + 3:a + 7] = lay
-    env.data.qvel[:] = 0.0
-    mujoco.mj_forward(env.model, env.data)
+    env.set_bottle_pose("bottle_a", np.concatenate([centre + np.array([0, 0, 0.032]) - 0.07 * axis, lay]))
     _settle(env, 1.0)
     s = env.desk_state()
     assert tidy_task.in_bag_and_resting(s, "bottle_a", env.mesh)
@@ -219,3 +214,18 @@ def test_inside_check_and_task_success_on_constructed_states() -> None:
     assert not tidy_task.task_succeeded(_state(bag, inside, speed=0.2), mesh)
     held = _state(bag, inside, gripper=(0.0, 0.22, 0.04))
     assert not tidy_task.goal_checks(held, mesh)["tissue"]
+
+
+def test_task_file_has_the_paper_steps_in_order_each_with_a_goal_check() -> None:
+    from trisystem import vocabulary
+
+    v = vocabulary.load("tidy_desk")
+    assert [s.text for s in v.subtasks if not s.recovery] == [
+        "flatten and open the bag", "put the first bottle in the bag", "put the second bottle in the bag",
+        "put the tissue in the bag"]
+    assert [s.text for s in v.subtasks if s.recovery] == ["open the bag again"]
+    assert v.scenarios == tidy_layouts.SCENARIOS
+    c = tidy_desk.BagConfig()
+    mesh = tidy_desk.bag_mesh(c)
+    checks = tidy_task.goal_checks(_state(mesh.points, {}), mesh)
+    assert {s.object for s in v.subtasks} <= set(checks)
