@@ -1,10 +1,11 @@
 """Seeded layouts of "tidy up the desk": where the bag lies and in what shape, where the bottles and the tissue are.
 
 The bag lies in the middle of the desk with its mouth toward the robot; the bottles stand on either side of it
-(one left, one right) and the tissue lies in front of one of them. The bag's shape is the scenario's: ``flat``,
+(one left, one right) and the tissue lies in front, to one side; both stay ``CLEARANCE`` clear of the flat bag's
+footprint (lip included), so nothing starts under or on the bag. The bag's shape is the scenario's: ``flat``,
 ``crumpled`` (pushed together with random wrinkles) or ``folded`` (its sealed end folded over the mouth, the flap
-reaching past the mouth onto the table, so the flap's edge can be picked up alone). The same (scenario, seed)
-always gives the same layout; every object is inside an arm's reach.
+reaching past the lip onto the desk, meant to let the flap's edge be picked up alone: not yet tried). The same
+(scenario, seed) always gives the same layout; every object is inside an arm's reach.
 """
 
 from __future__ import annotations
