@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 
 from robot_agent.robot import Robot
-from robot_agent.twin.env import TablewareEnv, TwinConfig, validate_action
+from robot_agent.twin.cell import validate_action
+from robot_agent.twin.env import TablewareEnv, TwinConfig
 from trisystem.observation import RobotObservation
 
 HOME_SPEED_FRACTION = 0.25  # reset_to_home moves at this fraction of the spec's max joint speed

@@ -1,5 +1,5 @@
 """The tidy-desk twin as an environment: the same 14-D action, 50 ms control period and three cameras as the
-tableware twin (``env.TablewareEnv``), with the bag, bottles and tissue laid out by ``tidy_layouts``.
+tableware twin (both are ``cell.ArmCell``s), with the bag, bottles and tissue laid out by ``tidy_layouts``.
 
 ``desk_state`` is the privileged truth the success checks (``tidy_task``) read: the bag's vertex positions, the
 bottles' and tissue's centres and speeds, and where the grippers are.
@@ -16,9 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from robot_agent.robot import RobotSpec  # noqa: E402
 from robot_agent.twin import scene, tidy_desk, tidy_layouts  # noqa: E402
-from robot_agent.twin.env import _release_gl_context, validate_action  # noqa: E402
+from robot_agent.twin.cell import ArmCell  # noqa: E402
 from robot_agent.twin.tidy_task import DeskState  # noqa: E402
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation  # noqa: E402
 
@@ -47,17 +46,13 @@ def _slide_dof(model: mujoco.MjModel, bodies: np.ndarray) -> np.ndarray:
     return adr[:, None] + np.arange(3)[None, :]
 
 
-class TidyDeskEnv:
+class TidyDeskEnv(ArmCell):
     """The MuJoCo twin of the ALOHA cell with a trash bag, two bottles and a tissue."""
 
     def __init__(self, config: TidyEnvConfig | None = None) -> None:
         self.config = config or TidyEnvConfig()
         c = self.config
-        self.model = tidy_desk.build_model(c.desk, c.solver, c.image_size)
-        self.data = mujoco.MjData(self.model)
-        self.idx = scene.Indices.of(self.model)
-        self.spec: RobotSpec = scene.robot_spec(self.model, c.image_size)
-        self.n_substeps = int(round(1.0 / (scene.CONTROL_HZ * c.solver.timestep)))
+        super().__init__(tidy_desk.build_model(c.desk, c.solver, c.image_size), c.image_size, c.solver.timestep)
         m = self.model
         self.mesh = tidy_desk.bag_mesh(c.desk.bag)
         self.bag_flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tidy_desk.BAG)
@@ -71,10 +66,7 @@ class TidyDeskEnv:
         self._tissue_dof = _slide_dof(m, nodes)
         self._bottle_qpos = {n: m.joint(f"{n}/free").qposadr[0] for n in tidy_desk.BOTTLES}
         self._bottle_dof = {n: m.joint(f"{n}/free").dofadr[0] for n in tidy_desk.BOTTLES}
-        self._renderer: mujoco.Renderer | None = None
         self.layout: tidy_layouts.TidyLayout | None = None
-        self._t0 = 0.0
-        self.steps = 0
 
     # ---- episode --------------------------------------------------------------------------------------------
     def reset(self, scenario: str, seed: int) -> RobotObservation:
@@ -101,45 +93,6 @@ class TidyDeskEnv:
         self._t0 = float(d.time)
         self.steps = 0
         return self.observe()
-
-    @property
-    def sim_time(self) -> float:
-        """Seconds since the episode's start."""
-        return float(self.data.time - self._t0)
-
-    def _set_joint_targets(self, action: np.ndarray, qpos_too: bool = False) -> None:
-        d, idx = self.data, self.idx
-        for k, arm in enumerate(scene.ARMS):
-            a = action[7 * k:7 * k + 7]
-            d.ctrl[idx.arm_ctrl[arm]] = a[:6]
-            f = scene.gripper_to_finger(a[6])
-            d.ctrl[idx.finger_ctrl[arm][0]] = f
-            d.ctrl[idx.finger_ctrl[arm][1]] = -f
-            if qpos_too:
-                d.qpos[idx.arm_qpos[arm]] = a[:6]
-                d.qpos[idx.finger_qpos[arm][0]] = f
-                d.qpos[idx.finger_qpos[arm][1]] = -f
-
-    def step(self, action: np.ndarray) -> None:
-        """Hold joint-position target ``action`` (14,) for one control period (50 ms); targets are clipped to the
-        joint limits. ``ValueError`` (nothing changes) for a wrong shape or dtype, NaN or inf."""
-        if self.layout is None:
-            raise RuntimeError("reset(scenario, seed) before step()")
-        a = np.clip(validate_action(action, self.spec), self.spec.lower, self.spec.upper)
-        self._set_joint_targets(a)
-        for _ in range(self.n_substeps):
-            mujoco.mj_step(self.model, self.data)
-        self.steps += 1
-
-    # ---- observation -------------------------------------------------------------------------------------
-    def state(self) -> np.ndarray:
-        """The 14-D proprio state (float32)."""
-        d, idx = self.data, self.idx
-        out = np.empty(14, dtype=np.float32)
-        for k, arm in enumerate(scene.ARMS):
-            out[7 * k:7 * k + 6] = d.qpos[idx.arm_qpos[arm]]
-            out[7 * k + 6] = scene.finger_to_gripper(d.qpos[idx.finger_qpos[arm][0]])
-        return out
 
     def bag_vertices(self) -> np.ndarray:
         """(n, 3) world positions of the bag's vertices (``self.mesh`` numbers them)."""
@@ -198,29 +151,3 @@ class TidyDeskEnv:
                                   (1.0, 0.0, 0.0, 0.0)))
         return PrivilegedTruth(scenario=self.layout.scenario if self.layout else "", objects=tuple(objects),
                                sim_time=self.sim_time)
-
-    def render(self, data: mujoco.MjData | None = None) -> dict[str, np.ndarray]:
-        """The three camera frames (H x W x 3 uint8) of ``data`` (default: the live simulation state)."""
-        if self._renderer is None:
-            s = self.config.image_size
-            self._renderer = mujoco.Renderer(self.model, s, s)
-        out = {}
-        try:
-            for cam in self.spec.cameras:
-                self._renderer.update_scene(self.data if data is None else data, camera=cam)
-                out[cam] = self._renderer.render().copy()
-        finally:
-            _release_gl_context()
-        return out
-
-    def observe(self) -> RobotObservation:
-        """Camera frames (if rendering is on), proprio state and privileged object poses."""
-        images = self.render() if self.config.render else {}
-        return RobotObservation(images=images, state=self.state(), privileged=self.truth())
-
-    def close(self) -> None:
-        """Free the renderer."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-            _release_gl_context()
