@@ -94,27 +94,15 @@ class StackConfig:
 
     def brain(self) -> tuple[str, list[str]]:
         """The Brain backend and its options: ``florence2`` on ``models/brain/tiny`` when present."""
-        if self.brain_backend is not None:
-            return self.brain_backend, _options(self.brain_options)
-        if LEARNED_BRAIN.is_dir():
-            return "florence2", _options((f"checkpoint={LEARNED_BRAIN}", *self.brain_options))
-        return "oracle", _options(self.brain_options)
+        return _backend(self.brain_backend, self.brain_options, "florence2", LEARNED_BRAIN, "oracle")
 
     def critic(self) -> tuple[str, list[str]]:
         """The Critic backend and its options: ``florence2`` on ``models/critic/tiny`` when present."""
-        if self.critic_backend is not None:
-            return self.critic_backend, _options(self.critic_options)
-        if LEARNED_CRITIC.is_dir():
-            return "florence2", _options((f"checkpoint={LEARNED_CRITIC}", *self.critic_options))
-        return "oracle", _options(self.critic_options)
+        return _backend(self.critic_backend, self.critic_options, "florence2", LEARNED_CRITIC, "oracle")
 
     def cerebellum(self) -> tuple[str, list[str]]:
         """The Cerebellum backend and its options: ``flow`` on ``models/cerebellum/flow`` when present."""
-        if self.cerebellum_backend is not None:
-            return self.cerebellum_backend, _options(self.cerebellum_options)
-        if LEARNED_CEREBELLUM.is_dir():
-            return "flow", _options((f"checkpoint={LEARNED_CEREBELLUM}", *self.cerebellum_options))
-        return "scripted", _options(self.cerebellum_options)
+        return _backend(self.cerebellum_backend, self.cerebellum_options, "flow", LEARNED_CEREBELLUM, "scripted")
 
     def robot_ids(self) -> list[str]:
         """The agents' robot ids: ``robot_id`` for one robot, ``robot_id-0`` ... for several."""
@@ -125,6 +113,17 @@ class StackConfig:
     @property
     def http_url(self) -> str:
         return f"http://{self.host}:{self.http_port}"
+
+
+def _backend(named: str | None, options: tuple[str, ...], learned: str, checkpoint: Path, stand_in: str
+             ) -> tuple[str, list[str]]:
+    """A model server's backend and its ``--option`` flags: the one named, else ``learned`` on ``checkpoint`` when
+    that is committed, else the twin's ``stand_in``."""
+    if named is not None:
+        return named, _options(options)
+    if checkpoint.is_dir():
+        return learned, _options((f"checkpoint={checkpoint}", *options))
+    return stand_in, _options(options)
 
 
 def _options(pairs: tuple[str, ...]) -> list[str]:

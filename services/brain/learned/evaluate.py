@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from services.brain.learned import model as M
 from services.brain.learned.backend import Florence2Brain
 from services.brain.learned.bench import plan_latency
 from services.brain.learned.data import KINDS, build_samples
@@ -42,7 +41,10 @@ class EvalArgs:
 
 def evaluate(args: EvalArgs) -> dict[str, Any]:
     """Evaluate a checkpoint; writes and returns the figures."""
-    brain = M.load(args.checkpoint)
+    backend = Florence2Brain({"checkpoint": str(args.checkpoint), "min_prob": str(args.decode.min_prob)})
+    backend.load()
+    brain = backend.brain
+    assert brain is not None
     cfg = brain.recipe.train
     if args.source:
         cfg = dataclasses.replace(cfg, source=args.source)
@@ -70,8 +72,6 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     for p, t in zip(preds, truth, strict=True):
         confusion[t][p] += 1
     k, n = sum(right), len(right)
-    backend = Florence2Brain({"checkpoint": str(args.checkpoint), "min_prob": str(args.decode.min_prob)})
-    backend.load()
     lat = plan_latency(backend, args.latency_calls)
     result = {
         "checkpoint": str(args.checkpoint), "checkpoint_sha256": checkpoint_sha256(args.checkpoint),
