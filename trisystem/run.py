@@ -221,8 +221,8 @@ def _up(args: argparse.Namespace) -> int:
              f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
         links = "plaintext (loopback only)" if config.tls_dir is None else f"mutual TLS ({config.tls_dir})"
         _say(f"gRPC links: {links}")
+        supervisor = Supervisor(stack, say=_say)  # before the panel is announced: a ready stack is supervised
         _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
-        supervisor = Supervisor(stack, say=_say)
         while True:
             supervisor.poll()
             time.sleep(0.25)
