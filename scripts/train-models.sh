@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Reproduces the twin models of models/MANIFEST.json (`make models`): records the twin datasets, trains the
-# Critic (tiny recipe) and the annotation retrieval model, calibrates and evaluates them, exports the checkpoints.
-# Stages: `collect`, `critic`, `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum`
-# (the flow policy on that set, and the Single baseline's), `brain`, or `all` (default). Hours of CPU on 2 cores:
-# collection runs two recorders side by side, Critic training ~3 min per epoch on 100 episodes.
+# annotation retrieval model, the Critic (tiny recipe), the Cerebellum and the Brain, calibrates and evaluates them,
+# exports the checkpoints. Stages: `collect` (the annotation model's 90 episodes), `annotation`, `data` (the
+# paper-size set, scripts/collect-data.sh), `critic` (on that set), `cerebellum` (the flow policy on that set, and
+# the Single baseline's), `brain`, or `all` (default), in that order. Hours of CPU on 2 cores: collection runs two
+# recorders side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/trisystem
@@ -32,17 +33,37 @@ stage_collect() {
   wait
 }
 
-stage_critic() {
-  $T critic train --recipe tiny --data "$DATA/train_a" "$DATA/train_b" --out "$DATA/critic" --frame-stride 3 \
-    --epochs 12 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2
-  $T critic calibrate --checkpoint "$DATA/critic" --data "$DATA/train_a" "$DATA/train_b"
-  $T critic eval --checkpoint "$DATA/critic" --data "$DATA/eval" --json "$DATA/critic-eval.json"
+PAPER=${PAPER:-data/paper}
+CRITIC_DATA=("$PAPER/a" "$PAPER/b" "$DATA/critic-left/a" "$DATA/critic-left/b")
+stage_critic() {  # on the paper set's auto labels, plus Left-cup episodes (the paper set has none), faults 0.5
+  left_cup() { $T twin collect --scenario left_cup --seed-start "$2" --episodes 12 --faults 0.5 --out "$1" --resume \
+    --batch 6 --no-progress && $T annotate run --data "$1"; }
+  left_cup "$DATA/critic-left/a" 0 & left_cup "$DATA/critic-left/b" 12 & wait
+  held_out_sets
+  $T critic train --recipe tiny --data "${CRITIC_DATA[@]}" --source auto --out "$DATA/critic" --frame-stride 4 \
+    --other-stride 8 --epochs 6 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2 --cache "$DATA/critic-cache"
+  $T critic calibrate --checkpoint "$DATA/critic" --data "${CRITIC_DATA[@]}"
+  # 40 held-out episodes (seeds 1100-1109 of every scenario), scored against the twin's truth
+  $T critic eval --checkpoint "$DATA/critic" --data "${HELD_OUT[@]}" --source gt --json "$DATA/critic-eval.json"
   $T critic export --checkpoint "$DATA/critic" --out models/critic/tiny --dtype float16
   cp "$DATA/critic-eval.json" models/critic/tiny/eval.json
   cp "$DATA/critic-eval.png" models/critic/tiny/eval.png
 }
 
-PAPER=${PAPER:-data/paper}
+HELD_OUT=("$DATA/brain-eval" "$DATA/brain-eval-left" "$DATA/critic-eval-extra/a" "$DATA/critic-eval-extra/b" \
+  "$DATA/critic-eval-extra/c")
+held_out_sets() {  # seeds 1100-1107 of each scenario (the Brain's), 1108-1109 too for the Critic's 40; resumable
+  for sc in ordered scattered fallen; do held_out "$DATA/brain-eval" "$sc" 1100 8; done
+  held_out "$DATA/brain-eval-left" left_cup 1100 8
+  for sc in ordered scattered; do held_out "$DATA/critic-eval-extra/a" "$sc" 1108 2; done
+  held_out "$DATA/critic-eval-extra/b" fallen 1108 2
+  held_out "$DATA/critic-eval-extra/c" left_cup 1108 2
+}
+held_out() {  # DIR SCENARIO SEED EPISODES: held-out episodes, cups on the right as in training, faults 0.3
+  $T twin collect --scenario "$2" --seed-start "$3" --episodes "$4" --faults 0.3 --cups-right-only --out "$1" \
+    --resume --no-progress
+}
+
 stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single baseline's (the instruction only)
   local args=(--data "$PAPER/a" "$PAPER/b" --seed 0 --threads 2 --cache "$DATA/flow-cache")  # the recipe's defaults
   $T cerebellum train "${args[@]}" --out "$DATA/cerebellum/flow"
@@ -58,9 +79,7 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
 stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
   $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 8 --seed 0 --threads 2 \
     --cache "$DATA/brain-cache"
-  # held out: seeds 1100-1107, no trainer's, cups on the right as in training; Left cup apart (out of distribution)
-  for sc in ordered scattered fallen; do brain_eval_part "$DATA/brain-eval" "$sc"; done
-  brain_eval_part "$DATA/brain-eval-left" left_cup
+  held_out_sets  # the Brain's: seeds 1100-1107; Left cup apart (out of distribution)
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval-left" --source gt \
     --json "$DATA/brain/eval-left-cup.json"
@@ -68,11 +87,6 @@ stage_brain() {  # the learned Brain on the paper set's auto labels, scored agai
     --metrics "$DATA/brain/eval.json"
   cp "$DATA/brain/eval.json" "$DATA/brain/eval.png" "$DATA/brain/eval-left-cup.json" models/brain/tiny/
 }
-brain_eval_part() {  # DIR SCENARIO: the Brain's 8 held-out episodes of SCENARIO, resumable
-  $T twin collect --scenario "$2" --seed-start 1100 --episodes 8 --faults 0.3 --cups-right-only --out "$1" \
-    --resume --no-progress
-}
-
 stage_annotation() {
   $T annotate train --data "$DATA/train_a" --data "$DATA/train_b" --out models/annotation/retrieval
   $T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
@@ -85,7 +99,7 @@ case "${1:-all}" in
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
-  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_brain ;;
+  all) stage_collect; stage_annotation; bash scripts/collect-data.sh; stage_critic; stage_cerebellum; stage_brain ;;
   *) echo "usage: $0 [collect|critic|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"

@@ -54,6 +54,26 @@ def test_perfect_critic_meets_every_goal():
     c = fig["completion"]
     assert c["segments"] == 2 and c["missed"] == 0
     assert c["median_error_frames"] == -1.0  # V = -1/40 > -0.041 one frame before the end
+    assert fig["per_subtask"]["b"]["aci_onsets"] == 1 and fig["per_subtask"]["b"]["aci_recall"] == 1.0
+    assert fig["per_subtask"]["a"]["completions"] == 1 and fig["per_subtask"]["a"]["completion_triggered_rate"] == 1
+    assert fig["voc_ci95"] == pytest.approx((1.0, 1.0))
+
+
+def test_every_rate_carries_its_interval():
+    el = _episode()
+    kind = np.full(100, "progress", dtype=object)
+    kind[10:13] = "anomaly"  # a false alarm in one of the two episodes
+    value = np.where(kind == "progress", el.value, -0.5)
+    clean = np.where(kind == "progress", el.value, np.nan)
+    clean_kind = np.full(100, "progress", dtype=object)
+    fig = compute([EpisodePredictions(el, kind, value), EpisodePredictions(el, clean_kind, clean)])
+    assert fig["false_alarms_per_episode"] == 0.5
+    lo, hi = fig["false_alarms_per_episode_ci95"]
+    assert lo == 0.0 and hi == 1.0  # two episodes: the bootstrap sees 0, 1 or 2 alarms in 2
+    lo, hi = fig["aci_recall_ci95"]
+    assert fig["aci_recall"] == 0.0 and lo == 0.0 and 0.5 < hi < 0.9  # Wilson, 0 of 2
+    assert set(fig["per_subtask"]) == {"a", "b"}
+    assert fig["per_subtask"]["b"]["aci_recall_ci95"] == pytest.approx(fig["aci_recall_ci95"])
 
 
 def test_late_detection_and_false_alarm_are_counted():

@@ -8,9 +8,12 @@ import argparse
 import json
 import shlex
 from pathlib import Path
+from typing import Any
 
 from trisystem.evaluation.runner import add_episode_arguments
-from trisystem.intervals import wilson
+from trisystem.intervals import bootstrap_mean, wilson
+
+PUSH_TICKS = 3  # the issue's goal: the push preempted within 3 control ticks
 
 
 def _closed_loop(args: argparse.Namespace) -> int:
@@ -24,24 +27,44 @@ def _closed_loop(args: argparse.Namespace) -> int:
     for ep in doc["episodes"]:
         a = audit(Path(ep["run_dir"]), ep["required"])
         rows.append({"scenario": ep["scenario"], "seed": ep["seed"], "success": ep["success"],
-                     "brain_calls": sum(ep["brain_calls"].values()), "audit": a})
-    n = len(rows)
-    within = sum(r["brain_calls"] <= 1.5 * r["audit"]["brain_call_minimum"] for r in rows)
-    clean = sum(not r["audit"]["false_completions"] and not r["audit"]["false_aci"] for r in rows)
-    doc["critic"] = {
-        "false_completions_per_episode": sum(r["audit"]["false_completions"] for r in rows) / n,
-        "false_aci_per_episode": sum(r["audit"]["false_aci"] for r in rows) / n,
-        "episodes_without_a_false_trigger": clean, "episodes_without_a_false_trigger_ci95": wilson(clean, n),
-        "brain_calls_within_1.5x_minimum": within, "brain_calls_within_1.5x_minimum_ci95": wilson(within, n),
+                     "brain_calls": sum(ep["brain_calls"].values()), "audit": a,
+                     "flush_after_push_ticks": (ep.get("measures") or {}).get("flush_after_push_ticks")})
+    doc["critic"] = critic_figures(rows) | {
+        "per_scenario": {sc: critic_figures([r for r in rows if r["scenario"] == sc])
+                         for sc in dict.fromkeys(r["scenario"] for r in rows)},
         "per_episode": [{k: v for k, v in r.items() if k != "audit"} | {
             k: r["audit"][k] for k in ("false_completions", "false_aci", "brain_call_minimum", "triggers")}
             for r in rows]}
     Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
     plot_path = Path(args.plot) if args.plot else Path(args.json).with_suffix(".png")
     plot(rows, plot_path)
-    print(json.dumps({k: v for k, v in doc["critic"].items() if k != "per_episode"}, indent=2))
+    print(json.dumps({k: v for k, v in doc["critic"].items() if k not in ("per_episode", "per_scenario")}, indent=2))
     print(f"per-episode timelines: {plot_path}")
     return 0
+
+
+def critic_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The closed-loop goals of the Critic over audited episodes, each with its 95 % interval: false completions and
+    false ``<aci>`` per episode (bootstrap over episodes), episodes with Brain calls within 1.5x the minimum, and
+    pushes caught within ``PUSH_TICKS`` control ticks (of the episodes whose twin recorded a push; Wilson)."""
+    n = len(rows)
+    fc = [r["audit"]["false_completions"] for r in rows]
+    fa = [r["audit"]["false_aci"] for r in rows]
+    within = sum(r["brain_calls"] <= 1.5 * r["audit"]["brain_call_minimum"] for r in rows)
+    clean = sum(not c and not a for c, a in zip(fc, fa, strict=True))
+    pushed = [r for r in rows if r["audit"]["push_time"] is not None]
+    caught = sum(r["flush_after_push_ticks"] is not None and r["flush_after_push_ticks"] <= PUSH_TICKS for r in pushed)
+    calls = sum(r["brain_calls"] for r in rows)
+    minimum = sum(r["audit"]["brain_call_minimum"] for r in rows)
+    return {"episodes": n, "successes": sum(r["success"] for r in rows),
+            "false_completions_per_episode": sum(fc) / n if n else None,
+            "false_completions_per_episode_ci95": bootstrap_mean(fc),
+            "false_aci_per_episode": sum(fa) / n if n else None, "false_aci_per_episode_ci95": bootstrap_mean(fa),
+            "episodes_without_a_false_trigger": clean, "episodes_without_a_false_trigger_ci95": wilson(clean, n),
+            "brain_calls": calls, "brain_call_minimum": minimum,
+            "brain_calls_within_1.5x_minimum": within, "brain_calls_within_1.5x_minimum_ci95": wilson(within, n),
+            f"push_caught_within_{PUSH_TICKS}_ticks": caught, "pushes": len(pushed),
+            f"push_caught_within_{PUSH_TICKS}_ticks_ci95": wilson(caught, len(pushed))}
 
 
 def register(parser: argparse.ArgumentParser, name: str) -> None:

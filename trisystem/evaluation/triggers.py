@@ -40,7 +40,8 @@ def audit(run_dir: Path, required: list[str]) -> dict[str, Any]:
         marked.append({"trigger": r["trigger"], "subtask": r.get("subtask"), "sim_time": t, "false": false})
     values = [(r["sim_time"], r["value"]) for r in trace if r["type"] == "verdict" and r.get("value") is not None
               and r.get("sim_time") is not None]
-    return {"triggers": marked, "falls": falls, "values": values,
+    push = next((w["sim_time"] for w in twin if w.get("push_time") is not None), None)
+    return {"triggers": marked, "falls": falls, "values": values, "push_time": push,
             "false_completions": sum(m["false"] for m in marked if m["trigger"] == "completed"),
             "false_aci": sum(m["false"] for m in marked if m["trigger"] == "anomaly"),
             "brain_call_minimum": 1 + len(required) + len(falls)}

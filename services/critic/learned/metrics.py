@@ -28,6 +28,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -35,6 +36,7 @@ import numpy as np
 
 from services.critic.learned.data import EpisodeLabels, completed_segments
 from trisystem.aci_gate import AciGate, GateConfig
+from trisystem.intervals import bootstrap_mean, wilson
 from trisystem.progress import TAU_SUCC
 
 
@@ -110,11 +112,15 @@ def other_subtask_figures(true: np.ndarray, kind: np.ndarray, value: np.ndarray,
     kind = np.asarray(kind, dtype=object)
     prog = kind == "progress"
     below = prog & (true <= tau)
+    false_done = int((value[below] > tau[below]).sum())
+    aci = int((kind == "anomaly").sum())
     return {
         "questions": len(kind),
         "value_mae": float(np.abs(value[prog] - true[prog]).mean()) if prog.any() else float("nan"),
-        "false_completion_rate": float((value[below] > tau[below]).mean()) if below.any() else float("nan"),
-        "aci_rate": float((kind == "anomaly").mean()) if len(kind) else float("nan"),
+        "false_completion_rate": false_done / int(below.sum()) if below.any() else float("nan"),
+        "false_completion_rate_ci95": wilson(false_done, int(below.sum())),
+        "aci_rate": aci / len(kind) if len(kind) else float("nan"),
+        "aci_rate_ci95": wilson(aci, len(kind)),
     }
 
 
@@ -166,6 +172,8 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
     misses = completed = 0
     n_eval = n_nv = 0
     per_subtask: dict[str, list[float]] = {}
+    tally: defaultdict[str, Counter[str]] = defaultdict(Counter)  # per subtask: accidents, completions
+    episode_false_alarms: list[int] = []
     other_true: list[float] = []
     other_tau: list[float] = []
     other_kind: list[str] = []
@@ -198,27 +206,34 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
             if seg.onset is None:
                 continue
             onsets += 1
+            tally[seg.subtask]["aci_onsets"] += 1
             if p.onset_p is not None and seg.onset in p.onset_p:
                 asked = p.onset_p[seg.onset] >= p.aci_threshold
             else:
                 asked = p.kind[seg.start:seg.end] == "anomaly"
             first = seg.onset - seg.start
-            caught += int(preemptions(asked, config.gate)[first:first + config.recall_window + 1].any())
+            hit = int(preemptions(asked, config.gate)[first:first + config.recall_window + 1].any())
+            caught += hit
+            tally[seg.subtask]["aci_caught"] += hit
             if seg.onset_recorded:
                 zone[seg.onset:seg.end + config.recall_window] = True
             else:  # no recorded moment: the whole failing attempt
                 zone[seg.start:seg.end + config.recall_window] = True
                 early[seg.start:seg.onset] = True
         events = aci_events(p.kind, config.gate)
-        false_alarms += sum(1 for f in events if not zone[f])
+        episode_false_alarms.append(sum(1 for f in events if not zone[f]))
+        false_alarms += episode_false_alarms[-1]
         before_window += sum(1 for f in events if early[f])
         for seg in done:
             completed += 1
             t = tau.get(seg.subtask, TAU_SUCC)
             idx = np.arange(seg.start, seg.end)
             trig = idx[prog[idx] & (p.value[idx] > t)]
+            tally[seg.subtask]["completions"] += 1
             if len(trig):
                 timing.append(int(trig[0]) - (seg.end - 1))
+                tally[seg.subtask]["completion_triggered"] += 1
+                tally[seg.subtask]["completion_early_by_more_than_10"] += int(timing[-1] < -10)
             else:
                 misses += 1
     n_ep = max(1, len(preds))
@@ -230,12 +245,16 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
         "no_verdict_rate": n_nv / max(1, n_eval),
         "voc": float(np.mean(vocs)) if vocs else float("nan"),
         "voc_segments": len(vocs),
+        "voc_ci95": bootstrap_mean(vocs),
         "voc_per_subtask": {g: float(np.mean(v)) for g, v in sorted(per_subtask.items())},
+        "per_subtask": _per_subtask(per_subtask, tally),
         "value_mae": float(np.mean(abs_err)) if abs_err else float("nan"),
         "aci_onsets": onsets,
         "aci_recall": caught / onsets if onsets else float("nan"),
+        "aci_recall_ci95": wilson(caught, onsets),
         "false_alarms": false_alarms,
         "false_alarms_per_episode": false_alarms / n_ep,
+        "false_alarms_per_episode_ci95": bootstrap_mean(episode_false_alarms),
         "aci_before_window": before_window,
         "completion": {
             "segments": completed,
@@ -248,3 +267,26 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
         "other_subtask": other_subtask_figures(np.array(other_true), np.array(other_kind, dtype=object),
                                                np.array(other_value, dtype=float), np.array(other_tau)),
     }
+
+
+def _per_subtask(vocs: Mapping[str, list[float]], tally: Mapping[str, Counter[str]]) -> dict:
+    """Per subtask: VOC with its interval over segments, accidents caught and completions triggered, with
+    Wilson intervals."""
+    out = {}
+    for g in sorted(set(vocs) | set(tally)):
+        c = tally.get(g, Counter())
+        onsets, caught, done, triggered = (c[k] for k in ("aci_onsets", "aci_caught", "completions",
+                                                             "completion_triggered"))
+        out[g] = {
+            "voc": float(np.mean(vocs[g])) if vocs.get(g) else float("nan"),
+            "voc_ci95": bootstrap_mean(vocs.get(g, [])),
+            "voc_segments": len(vocs.get(g, [])),
+            "aci_onsets": onsets,
+            "aci_recall": caught / onsets if onsets else float("nan"),
+            "aci_recall_ci95": wilson(caught, onsets),
+            "completions": done,
+            "completion_triggered_rate": triggered / done if done else float("nan"),
+            "completion_triggered_ci95": wilson(triggered, done),
+            "completion_early_by_more_than_10": c["completion_early_by_more_than_10"],
+        }
+    return out
