@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Reproduces the twin models of models/MANIFEST.json (`make models`): records the twin datasets, trains the
 # annotation retrieval model, the Critic (tiny recipe), the Cerebellum and the Brain, calibrates and evaluates them,
-# exports the checkpoints. Stages: `collect` (the annotation model's 90 episodes), `annotation`, `data` (the
-# paper-size set, scripts/collect-data.sh), `critic` (on that set), `cerebellum` (the flow policy on that set, and
-# the Single baseline's), `brain`, or `all` (default), in that order. Hours of CPU on 2 cores: collection runs two
-# recorders side by side.
+# exports the checkpoints. Stages: `collect` (the 90 episodes of the Critic and the annotation model), `critic`,
+# `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum` (the flow policy on that set, and
+# the Single baseline's), `brain`, or `all` (default), in that order; `critic-paper` (the Critic on the paper set, an
+# experiment that does not replace the committed one; services/critic/learned/README.md) runs only when named.
+# Hours of CPU on 2 cores: collection runs two recorders side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=.venv/bin/trisystem
@@ -35,19 +36,29 @@ stage_collect() {
 
 PAPER=${PAPER:-data/paper}
 CRITIC_DATA=("$PAPER/a" "$PAPER/b" "$DATA/critic-left/a" "$DATA/critic-left/b")
-stage_critic() {  # on the paper set's auto labels, plus Left-cup episodes (the paper set has none), faults 0.5
+stage_critic() {  # the committed Critic: on the 90 episodes of `collect`
+  $T critic train --recipe tiny --data "$DATA/train_a" "$DATA/train_b" --out "$DATA/critic" --frame-stride 3 \
+    --epochs 12 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2
+  $T critic calibrate --checkpoint "$DATA/critic" --data "$DATA/train_a" "$DATA/train_b"
+  $T critic eval --checkpoint "$DATA/critic" --data "$DATA/eval" --json "$DATA/critic-eval.json"
+  held_out_sets  # 40 held-out episodes (seeds 1100-1109 of every scenario), scored against the twin's truth
+  $T critic eval --checkpoint "$DATA/critic" --data "${HELD_OUT[@]}" --source gt --json "$DATA/critic-eval-40.json"
+  $T critic export --checkpoint "$DATA/critic" --out models/critic/tiny --dtype float16
+  cp "$DATA/critic-eval.json" models/critic/tiny/eval.json
+  cp "$DATA/critic-eval.png" models/critic/tiny/eval.png
+  cp "$DATA/critic-eval-40.json" models/critic/tiny/eval-held-out-40.json
+}
+
+stage_critic_paper() {  # an experiment, not exported: the paper set's auto labels plus Left-cup episodes (faults 0.5)
   left_cup() { $T twin collect --scenario left_cup --seed-start "$2" --episodes 12 --faults 0.5 --out "$1" --resume \
     --batch 6 --no-progress && $T annotate run --data "$1"; }
   left_cup "$DATA/critic-left/a" 0 & left_cup "$DATA/critic-left/b" 12 & wait
   held_out_sets
-  $T critic train --recipe tiny --data "${CRITIC_DATA[@]}" --source auto --out "$DATA/critic" --frame-stride 4 \
-    --other-stride 8 --epochs 6 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2 --cache "$DATA/critic-cache"
-  $T critic calibrate --checkpoint "$DATA/critic" --data "${CRITIC_DATA[@]}"
-  # 40 held-out episodes (seeds 1100-1109 of every scenario), scored against the twin's truth
-  $T critic eval --checkpoint "$DATA/critic" --data "${HELD_OUT[@]}" --source gt --json "$DATA/critic-eval.json"
-  $T critic export --checkpoint "$DATA/critic" --out models/critic/tiny --dtype float16
-  cp "$DATA/critic-eval.json" models/critic/tiny/eval.json
-  cp "$DATA/critic-eval.png" models/critic/tiny/eval.png
+  $T critic train --recipe tiny --data "${CRITIC_DATA[@]}" --source auto --out "$DATA/critic-paper" --frame-stride 6 \
+    --other-stride 8 --epochs 2 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2 --cache "$DATA/critic-cache"
+  $T critic calibrate --checkpoint "$DATA/critic-paper" --data "${CRITIC_DATA[@]}"
+  $T critic eval --checkpoint "$DATA/critic-paper" --data "${HELD_OUT[@]}" --source gt \
+    --json "$DATA/critic-paper-eval-40.json"
 }
 
 HELD_OUT=("$DATA/brain-eval" "$DATA/brain-eval-left" "$DATA/critic-eval-extra/a" "$DATA/critic-eval-extra/b" \
@@ -95,11 +106,12 @@ stage_annotation() {
 case "${1:-all}" in
   collect) stage_collect ;;
   critic) stage_critic ;;
+  critic-paper) stage_critic_paper ;;
   annotation) stage_annotation ;;
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
-  all) stage_collect; stage_annotation; bash scripts/collect-data.sh; stage_critic; stage_cerebellum; stage_brain ;;
-  *) echo "usage: $0 [collect|critic|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
+  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_brain ;;
+  *) echo "usage: $0 [collect|critic|critic-paper|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"
