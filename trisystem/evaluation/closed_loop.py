@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from trisystem import vocabulary
 from trisystem.evaluation.measures import measures
+from trisystem.evaluation.triggers import within_budget
 from trisystem.intervals import wilson
 from trisystem.launcher import Stack, StackConfig, control_token, robot_connected
 from trisystem.run import start_task, wait_task
@@ -117,7 +118,7 @@ def _figures(ms: list[dict[str, Any]]) -> dict[str, Any]:
     ended: dict[str, int] = {}
     for m in ms:
         ended[m["ended"]] = ended.get(m["ended"], 0) + 1
-    within = sum(m["brain_calls_total"] <= 1.5 * m["brain_call_minimum"] for m in ms)
+    within = sum(within_budget(m["brain_calls_total"], m["brain_call_minimum"]) for m in ms)
     return {"brain_calls_by_reason": {r: _mean([m["brain_calls"].get(r, 0) for m in ms]) for r in reasons},
             "brain_calls_within_1.5x_minimum": within, "brain_calls_within_1.5x_minimum_ci95": wilson(within, len(ms)),
             "sim_time_s_mean": _mean([m["sim_time_s"] for m in ms]),

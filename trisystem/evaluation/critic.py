@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from trisystem.evaluation.runner import add_episode_arguments
+from trisystem.evaluation.triggers import audit, plot, within_budget
 from trisystem.intervals import bootstrap_mean, wilson
 
 PUSH_TICKS = 3  # the issue's goal: the push preempted within 3 control ticks
@@ -18,7 +19,6 @@ PUSH_TICKS = 3  # the issue's goal: the push preempted within 3 control ticks
 
 def _closed_loop(args: argparse.Namespace) -> int:
     from trisystem.evaluation.runner import run_episodes
-    from trisystem.evaluation.triggers import audit, plot
 
     options = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()
     backends = {"brain": ("oracle", ()), "cerebellum": ("scripted", ()), "critic": ("florence2", options)}
@@ -45,12 +45,13 @@ def _closed_loop(args: argparse.Namespace) -> int:
 
 def critic_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The closed-loop goals of the Critic over audited episodes, each with its 95 % interval: false completions and
-    false ``<aci>`` per episode (bootstrap over episodes), episodes with Brain calls within 1.5x the minimum, and
-    pushes caught within ``PUSH_TICKS`` control ticks (of the episodes whose twin recorded a push; Wilson)."""
+    false ``<aci>`` per episode (bootstrap over episodes), episodes with Brain calls within ``BRAIN_CALL_BUDGET``
+    times the minimum, and pushes caught within ``PUSH_TICKS`` control ticks (of the episodes whose twin recorded a
+    push; Wilson)."""
     n = len(rows)
     fc = [r["audit"]["false_completions"] for r in rows]
     fa = [r["audit"]["false_aci"] for r in rows]
-    within = sum(r["brain_calls"] <= 1.5 * r["audit"]["brain_call_minimum"] for r in rows)
+    within = sum(within_budget(r["brain_calls"], r["audit"]["brain_call_minimum"]) for r in rows)
     clean = sum(not c and not a for c, a in zip(fc, fa, strict=True))
     pushed = [r for r in rows if r["audit"]["push_time"] is not None]
     caught = sum(r["flush_after_push_ticks"] is not None and r["flush_after_push_ticks"] <= PUSH_TICKS for r in pushed)

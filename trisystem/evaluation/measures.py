@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from trisystem import vocabulary
-from trisystem.evaluation.triggers import audit
+from trisystem.evaluation.triggers import audit, push_record
 
 EVALUATOR = "the evaluator"  # how the orchestrator's reason for an evaluator's end begins (orchestrator.tally)
 
@@ -46,7 +46,7 @@ def ended_by(summary: dict[str, Any]) -> str:
 
 def flush_after_push(trace: list[dict[str, Any]], hz: float) -> int | None:
     """Ticks from the first frame showing the push begun to the ``<aci>`` flush after it; None without both."""
-    push = next((r for r in trace if r["type"] == "twin" and r.get("push_time") is not None), None)
+    push = push_record(trace)
     if push is None:
         return None
     flush = next((r for r in trace if r["type"] == "trigger" and r["trigger"] == "anomaly"

@@ -14,6 +14,7 @@ from typing import Any
 
 from trisystem import vocabulary
 
+BRAIN_CALL_BUDGET = 1.5  # the goal: Brain calls within 1.5x the episode's minimum
 ACCIDENT_WINDOW = (-1.0, 3.0)  # seconds of sim time from a cup's fall: an <aci> inside it answers that accident
 
 
@@ -40,11 +41,22 @@ def audit(run_dir: Path, required: list[str]) -> dict[str, Any]:
         marked.append({"trigger": r["trigger"], "subtask": r.get("subtask"), "sim_time": t, "false": false})
     values = [(r["sim_time"], r["value"]) for r in trace if r["type"] == "verdict" and r.get("value") is not None
               and r.get("sim_time") is not None]
-    push = next((w["sim_time"] for w in twin if w.get("push_time") is not None), None)
-    return {"triggers": marked, "falls": falls, "values": values, "push_time": push,
+    push = push_record(trace)
+    return {"triggers": marked, "falls": falls, "values": values,
+            "push_time": None if push is None else push["sim_time"],
             "false_completions": sum(m["false"] for m in marked if m["trigger"] == "completed"),
             "false_aci": sum(m["false"] for m in marked if m["trigger"] == "anomaly"),
             "brain_call_minimum": 1 + len(required) + len(falls)}
+
+
+def push_record(trace: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The first ``twin`` record that shows the push begun (Fallen), or None."""
+    return next((r for r in trace if r["type"] == "twin" and r.get("push_time") is not None), None)
+
+
+def within_budget(brain_calls: int, minimum: int) -> bool:
+    """Whether an episode's Brain calls are within ``BRAIN_CALL_BUDGET`` times the fewest it needs."""
+    return brain_calls <= BRAIN_CALL_BUDGET * minimum
 
 
 def plot(rows: list[dict[str, Any]], path: Path) -> None:

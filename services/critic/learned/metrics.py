@@ -166,12 +166,10 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
     tau = dict(tau or {})
     vocs: list[float] = []
     abs_err: list[float] = []
-    onsets = caught = 0
-    false_alarms = before_window = 0
+    before_window = 0
     timing: list[int] = []
-    misses = completed = 0
     n_eval = n_nv = 0
-    per_subtask: dict[str, list[float]] = {}
+    voc_by_subtask: dict[str, list[float]] = {}
     tally: defaultdict[str, Counter[str]] = defaultdict(Counter)  # per subtask: accidents, completions
     episode_false_alarms: list[int] = []
     other_true: list[float] = []
@@ -199,22 +197,20 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
             if len(idx) >= config.min_frames:
                 r = spearman(idx, p.value[idx])
                 vocs.append(r)
-                per_subtask.setdefault(seg.subtask, []).append(r)
+                voc_by_subtask.setdefault(seg.subtask, []).append(r)
         zone = np.zeros(el.length, dtype=bool)
         early = np.zeros(el.length, dtype=bool)
         for seg in el.segments:
             if seg.onset is None:
                 continue
-            onsets += 1
             tally[seg.subtask]["aci_onsets"] += 1
             if p.onset_p is not None and seg.onset in p.onset_p:
                 asked = p.onset_p[seg.onset] >= p.aci_threshold
             else:
                 asked = p.kind[seg.start:seg.end] == "anomaly"
             first = seg.onset - seg.start
-            hit = int(preemptions(asked, config.gate)[first:first + config.recall_window + 1].any())
-            caught += hit
-            tally[seg.subtask]["aci_caught"] += hit
+            window = preemptions(asked, config.gate)[first:first + config.recall_window + 1]
+            tally[seg.subtask]["aci_caught"] += int(window.any())
             if seg.onset_recorded:
                 zone[seg.onset:seg.end + config.recall_window] = True
             else:  # no recorded moment: the whole failing attempt
@@ -222,10 +218,8 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
                 early[seg.start:seg.onset] = True
         events = aci_events(p.kind, config.gate)
         episode_false_alarms.append(sum(1 for f in events if not zone[f]))
-        false_alarms += episode_false_alarms[-1]
         before_window += sum(1 for f in events if early[f])
         for seg in done:
-            completed += 1
             t = tau.get(seg.subtask, TAU_SUCC)
             idx = np.arange(seg.start, seg.end)
             trig = idx[prog[idx] & (p.value[idx] > t)]
@@ -234,8 +228,9 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
                 timing.append(int(trig[0]) - (seg.end - 1))
                 tally[seg.subtask]["completion_triggered"] += 1
                 tally[seg.subtask]["completion_early_by_more_than_10"] += int(timing[-1] < -10)
-            else:
-                misses += 1
+    total = sum(tally.values(), Counter())
+    onsets, caught, completed = total["aci_onsets"], total["aci_caught"], total["completions"]
+    false_alarms = sum(episode_false_alarms)
     n_ep = max(1, len(preds))
     t_arr = np.array(timing, dtype=float)
     return {
@@ -246,8 +241,7 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
         "voc": float(np.mean(vocs)) if vocs else float("nan"),
         "voc_segments": len(vocs),
         "voc_ci95": bootstrap_mean(vocs),
-        "voc_per_subtask": {g: float(np.mean(v)) for g, v in sorted(per_subtask.items())},
-        "per_subtask": _per_subtask(per_subtask, tally),
+        "per_subtask": _per_subtask(voc_by_subtask, tally),
         "value_mae": float(np.mean(abs_err)) if abs_err else float("nan"),
         "aci_onsets": onsets,
         "aci_recall": caught / onsets if onsets else float("nan"),
@@ -259,7 +253,7 @@ def compute(preds: Sequence[EpisodePredictions], tau: Mapping[str, float] | None
         "completion": {
             "segments": completed,
             "triggered": len(timing),
-            "missed": misses,
+            "missed": completed - len(timing),
             "mean_abs_error_frames": float(np.abs(t_arr).mean()) if len(t_arr) else float("nan"),
             "median_error_frames": float(np.median(t_arr)) if len(t_arr) else float("nan"),
             "early_by_more_than_10": int((t_arr < -10).sum()),
