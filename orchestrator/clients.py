@@ -3,6 +3,10 @@
 Every RPC carries a deadline; its latency is measured on the monotonic clock and recorded client-side in
 ``trisystem_rpc_seconds{robot,service,method}``. A failed call raises ``ModelCallError`` saying whether retrying can
 help (the server is down or slow) or not (it rejected the request).
+
+Each request carries only the frames of the cameras the server's ``Describe`` card names (``orchestrator.frames``),
+asked once per server and again after a call failed in a way that a restart explains (the server may come back with
+another backend). Until a card is known every frame is sent, which every server accepts.
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ from typing import Generic, TypeVar
 import grpc
 import grpc.aio
 
-from orchestrator.metrics import RPC_SECONDS
+from orchestrator.frames import frame_bytes, only_cameras
+from orchestrator.metrics import FRAME_BYTES, RPC_SECONDS
 from trisystem import defaults
 from trisystem.tls import TLSConfig
 from trisystem.v1 import (
@@ -60,9 +65,10 @@ class Deadlines:
     plan: float = 30.0
     act: float = 5.0
     evaluate: float = 2.0
+    describe: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("plan", "act", "evaluate"):
+        for name in ("plan", "act", "evaluate", "describe"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"deadline {name} must be > 0 s, got {getattr(self, name)}")
 
@@ -103,11 +109,30 @@ class ModelClients:
         self._brain = brain_pb2_grpc.BrainStub(self._channels["brain"])
         self._cerebellum = cerebellum_pb2_grpc.CerebellumStub(self._channels["cerebellum"])
         self._critic = critic_pb2_grpc.CriticStub(self._channels["critic"])
+        self._describe = {"brain": self._brain.Describe, "cerebellum": self._cerebellum.Describe,
+                          "critic": self._critic.Describe}
+        self._cameras: dict[str, frozenset[str]] = {}  # each server's card's cameras, once asked
+
+    async def _observation(self, service: str, observation: common_pb2.Observation, robot: str
+                           ) -> common_pb2.Observation:
+        """``observation`` cut to the cameras ``service`` reads (its card asked first if not known yet), its frame
+        bytes counted."""
+        if service not in self._cameras:
+            try:
+                card = await self._describe[service](common_pb2.DescribeRequest(), timeout=self.deadlines.describe)
+            except grpc.aio.AioRpcError:
+                card = None  # the call itself will say what is wrong with the server
+            if card is not None:
+                self._cameras[service] = frozenset(card.cameras)
+        sent = only_cameras(observation, self._cameras.get(service))
+        FRAME_BYTES.labels(robot=robot, link=service).inc(frame_bytes(sent))
+        return sent
 
     async def plan(self, observation: common_pb2.Observation, instruction: str, memory: str,
                    *, robot: str) -> Timed[brain_pb2.PlanResponse]:
         """g_t <- Brain(O_t, l, m); ``memory`` "" is None."""
-        request = brain_pb2.PlanRequest(observation=observation, instruction=instruction, memory=memory)
+        request = brain_pb2.PlanRequest(observation=await self._observation("brain", observation, robot),
+                                        instruction=instruction, memory=memory)
         return await self._call("brain", "Plan", robot, self.deadlines.plan,
                                 lambda t: self._brain.Plan(request, timeout=t))
 
@@ -115,15 +140,16 @@ class ModelClients:
                   horizon: int = 0, sample_seed: int = 0) -> Timed[common_pb2.ActionChunk]:
         """A <- Cerebellum(O_t, s_t, g_t) for plan ``epoch``; ``horizon`` 0 is the server's default H;
         ``sample_seed`` 0 lets the server seed a sampling policy's noise from the request."""
-        request = cerebellum_pb2.ActRequest(observation=observation, subtask=subtask, epoch=epoch, horizon=horizon,
-                                            sample_seed=sample_seed)
+        request = cerebellum_pb2.ActRequest(observation=await self._observation("cerebellum", observation, robot),
+                                            subtask=subtask, epoch=epoch, horizon=horizon, sample_seed=sample_seed)
         return await self._call("cerebellum", "Act", robot, self.deadlines.act,
                                 lambda t: self._cerebellum.Act(request, timeout=t))
 
     async def evaluate(self, observation: common_pb2.Observation, subtask: str,
                        *, robot: str) -> Timed[critic_pb2.EvaluateResponse]:
         """y_t, V_t <- Critic(O_t, g_t)."""
-        request = critic_pb2.EvaluateRequest(observation=observation, subtask=subtask)
+        request = critic_pb2.EvaluateRequest(observation=await self._observation("critic", observation, robot),
+                                             subtask=subtask)
         return await self._call("critic", "Evaluate", robot, self.deadlines.evaluate,
                                 lambda t: self._critic.Evaluate(request, timeout=t))
 
@@ -133,6 +159,8 @@ class ModelClients:
         try:
             response = await invoke(deadline)
         except grpc.aio.AioRpcError as e:
+            if e.code() not in FATAL_CODES:  # down or restarted, perhaps with another backend: ask its card again
+                self._cameras.pop(service, None)
             raise ModelCallError(service, method, e.code(), e.details() or "", time.perf_counter() - start) from e
         seconds = time.perf_counter() - start
         RPC_SECONDS.labels(robot=robot, service=service, method=method).observe(seconds)

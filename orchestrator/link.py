@@ -6,6 +6,8 @@ import asyncio
 import time
 from collections.abc import AsyncIterator, Callable
 
+from orchestrator.frames import frame_bytes
+from orchestrator.metrics import FRAME_BYTES, OBSERVATIONS
 from orchestrator.uplink import UplinkError
 from trisystem.v1 import agent_pb2, common_pb2
 
@@ -46,6 +48,8 @@ class RobotLink:
     def deliver_observation(self, observation: common_pb2.Observation) -> None:
         """A new observation arrived: it becomes the latest."""
         self._heard = time.monotonic()
+        OBSERVATIONS.labels(robot=self.id).inc()
+        FRAME_BYTES.labels(robot=self.id, link="agent").inc(frame_bytes(observation))
         self.latest = observation
         self.epoch = max(self.epoch, int(observation.epoch_executing))
         if self.on_observation is not None:

@@ -31,6 +31,10 @@ BRAIN_CALLS = Counter("trisystem_brain_calls", "Brain (System Two) queries, by w
                       ["robot", "reason"], registry=REGISTRY)
 CRITIC_EVALUATIONS = Counter("trisystem_critic_evaluations", "Critic (System Three) verdicts received",
                              ["robot"], registry=REGISTRY)
+CRITIC_FRAMES_SKIPPED = Counter("trisystem_critic_frames_skipped", "Frames the Critic never judged because it was "
+                                "still busy with an earlier one (frames during a Brain query or a Critic outage "
+                                "are not counted); 0 while the Critic keeps up with the robot", ["robot"],
+                                registry=REGISTRY)
 PREEMPTIONS = Counter("trisystem_preemptions", "Algorithm 1 triggers that preempted execution, by trigger",
                       ["robot", "reason"], registry=REGISTRY)
 TRIGGERS_WITHHELD = Counter("trisystem_triggers_withheld", "Critic ticks whose trigger condition held but did not "
@@ -47,6 +51,11 @@ LINK_REFUSALS = Counter("trisystem_link_refusals", "Agents refused on AgentLink 
                         "robot, a malformed observation)", ["robot", "reason"], registry=REGISTRY)
 TLS_REFUSED = Counter("trisystem_tls_refused", "Peers refused on a secured link, by why (link: agent)",
                       ["link", "reason"], registry=REGISTRY)
+OBSERVATIONS = Counter("trisystem_observations", "Observations received from each robot", ["robot"],
+                       registry=REGISTRY)
+FRAME_BYTES = Counter("trisystem_frame_bytes", "Image bytes on the frame path, by link: agent (received from the "
+                      "robot), brain, cerebellum, critic (sent in requests: only the cameras each server's Describe "
+                      "declares)", ["robot", "link"], registry=REGISTRY)
 CRITIC_VALUE = Gauge("trisystem_critic_value", "Latest Critic progress value V_t in [-1, 0]", ["robot"],
                      registry=REGISTRY)
 ACTIONS_BUFFERED = Gauge("trisystem_actions_buffered", "Actions the agent reported still buffered", ["robot"],

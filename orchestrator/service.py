@@ -392,6 +392,9 @@ class AgentLinkService(agent_pb2_grpc.AgentLinkServicer):
             link.close(e.with_traceback(None))  # kept on the link: its traceback would hold this frame and the message
         except (grpc.aio.AioRpcError, asyncio.CancelledError):
             pass
+        except Exception:  # an orchestrator bug must not end the robot's link without a word
+            log.exception("robot %s: handling its message failed; closing its link", link.id)
+            raise
         finally:
             link.close()
 

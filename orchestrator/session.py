@@ -69,6 +69,7 @@ class Session:
         self._t0 = time.monotonic()
         self._changed = asyncio.Event()
         self._planning = False  # a Brain query is under way: no chunk requests, no critic ticks
+        self._brain_queries = 0  # Brain queries begun in this episode
         self._failing: dict[str, str] = {}  # service -> why; non-empty means the robot holds
         self._obs_count = 0  # observations received in this episode
         self._resume_at = 0  # ignore low-buffer reports before this many observations (a chunk was just sent)
@@ -215,6 +216,7 @@ class Session:
         """l.3-l.4 and the preemption: the Critic on the latest observation, asynchronously to the control path."""
         period = 1.0 / self.config.critic_hz
         last_seen = 0
+        counted_from: tuple[int, int] | None = None  # (frames, Brain queries) after the last good verdict
         backoff = self.config.backoff_initial_s
 
         def ready() -> bool:  # a new observation, no replan under way, no other server failing
@@ -224,13 +226,18 @@ class Session:
         while True:
             await self._until(ready)
             started = time.monotonic()
-            seen = self._obs_count
+            seen, queries = self._obs_count, self._brain_queries
             try:
                 await self._judge()
             except ModelCallError as e:
+                counted_from = None
                 backoff = await self._failed("critic", e, backoff)
                 continue
             backoff = self.config.backoff_initial_s
+            if counted_from is not None and counted_from[1] == queries and seen - counted_from[0] > 1:
+                self.tally.critic_frames_skipped += seen - counted_from[0] - 1
+                metrics.CRITIC_FRAMES_SKIPPED.labels(robot=self.robot).inc(seen - counted_from[0] - 1)
+            counted_from = (seen, queries) if self._brain_queries == queries else None  # none if this one replanned
             last_seen = seen
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
 
@@ -300,6 +307,7 @@ class Session:
     async def _query_brain(self, query: BrainQuery) -> float:
         """g_t <- Brain(O_t, l, m), retried with backoff while the Brain is down; ends the episode on the terminal
         subtask. Returns the Brain's model seconds."""
+        self._brain_queries += 1
         backoff = self.config.backoff_initial_s
         while True:
             obs = self.link.latest

@@ -27,6 +27,7 @@ class EpisodeTally:
     chunks_discarded: dict[str, int] = field(default_factory=dict)
     critic_evaluations: int = 0
     verdicts_dropped: int = 0
+    critic_frames_skipped: int = 0  # frames that arrived while the Critic was busy with an earlier one (wall clock)
     no_plans: int = 0  # Brain answers refused as no plan
     degraded: list[dict[str, Any]] = field(default_factory=list)
     twin_seen: tuple[tuple[str, ...], tuple[str, ...], bool, float | None] | None = None
@@ -67,6 +68,7 @@ class EpisodeTally:
             "subtasks": list(self.subtasks),
             "brain_calls": dict(status.brain_calls), "preemptions": dict(status.preemptions),
             "critic_evaluations": self.critic_evaluations, "verdicts_dropped": self.verdicts_dropped,
+            "critic_frames_skipped": self.critic_frames_skipped,
             "no_verdicts": scheduler.no_verdicts, "brain_no_plans": self.no_plans,
             "held_ticks": scheduler.held_ticks, "aci_unconfirmed_ticks": scheduler.unconfirmed_ticks,
             "chunks_sent": self.chunks_sent, "actions_sent": self.actions_sent,

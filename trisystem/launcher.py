@@ -92,6 +92,13 @@ class StackConfig:
         config = self.tls(name, server=server)
         return [] if config is None else config.flags()
 
+    def agent_log_of(self, robot_id: str) -> Path | None:
+        """Where robot ``robot_id``'s agent writes its records: ``agent_log`` for one robot, ``<stem>-<id><suffix>``
+        beside it for several (one writer per file)."""
+        if self.agent_log is None or self.robots == 1:
+            return self.agent_log
+        return self.agent_log.with_name(f"{self.agent_log.stem}-{robot_id}{self.agent_log.suffix}")
+
     def brain(self) -> tuple[str, list[str]]:
         """The Brain backend and its options: ``florence2`` on ``models/brain/tiny`` when present."""
         return _backend(self.brain_backend, self.brain_options, "florence2", LEARNED_BRAIN, "oracle")
@@ -276,7 +283,7 @@ class Stack:
             argv = [*cli, "agent", "--robot", c.robot, "--orchestrator", f"{c.host}:{c.link_port}",
                     "--robot-id", robot_id, "--clock", c.clock, *c.tls_flags(robot_id, server=False)]
             if c.agent_log is not None:
-                argv += ["--log", str(c.agent_log)]
+                argv += ["--log", str(c.agent_log_of(robot_id))]
             return Child("agent" if c.robots == 1 else f"agent-{robot_id}", argv,
                          lambda: robot_connected(c, robot_id), f"robot {robot_id} listed by GET /api/robots")
 

@@ -167,6 +167,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         help="the agent writes every tick, chunk, flush, link change and hold here as JSON lines "
                         "(robot_agent.records; `trisystem eval chaos` reads it)")
     if name == "up":
+        parser.add_argument("--robots", type=int, default=1,
+                            help="twin agents on the one orchestrator (default %(default)s); with several, their ids "
+                            "are <robot-id>-0, -1, ... and each writes its own --agent-log (<name>-<id>.jsonl)")
         parser.set_defaults(func=_up)
         return
     parser.add_argument("--scenario", default="fallen", help="twin scenario: ordered, scattered, left_cup, fallen")
@@ -182,7 +185,8 @@ def _config(args: argparse.Namespace) -> StackConfig:
                        cerebellum_port=args.cerebellum_port, critic_port=args.critic_port,
                        brain_backend=args.brain_backend,
                        cerebellum_backend=args.cerebellum_backend, critic_backend=args.critic_backend,
-                       robot_id=args.robot_id, tls_dir=args.tls_dir, agent_log=args.agent_log)
+                       robot_id=args.robot_id, tls_dir=args.tls_dir, agent_log=args.agent_log,
+                       robots=getattr(args, "robots", 1))
 
 
 def _say(line: str) -> None:
@@ -217,7 +221,7 @@ def _up(args: argparse.Namespace) -> int:
         for ch in stack.children:
             _say(f"  {ch.name:<12} pid {ch.process.pid:<7} log {ch.log}")
         took = stack.wait_ready(progress=_say)
-        _say(f"all five processes ready in {took:.1f} s (brain: {config.brain()[0]}, cerebellum: "
+        _say(f"all {len(stack.children)} processes ready in {took:.1f} s (brain: {config.brain()[0]}, cerebellum: "
              f"{config.cerebellum()[0]}, critic: {config.critic()[0]})")
         links = "plaintext (loopback only)" if config.tls_dir is None else f"mutual TLS ({config.tls_dir})"
         _say(f"gRPC links: {links}")

@@ -191,4 +191,4 @@ def test_sigterm_in_start_up_stops_every_child_promptly(tmp_path: Path) -> None:
         assert time.monotonic() - t0 < 6.0
         _assert_all_gone(up, pids)
         out = up.output()
-        assert "SIGTERM: stopping" in out and "all five processes ready" not in out
+        assert "SIGTERM: stopping" in out and "processes ready in" not in out

@@ -38,8 +38,8 @@ class Stack:
 
 
 @contextlib.contextmanager
-def stack(cerebellum_options: dict[str, str] | None = None) -> Iterator[Stack]:
-    brain, critic = WorldBrain(), WorldCritic()
+def stack(cerebellum_options: dict[str, str] | None = None, critic: WorldCritic | None = None) -> Iterator[Stack]:
+    brain, critic = WorldBrain(), critic or WorldCritic()
     cerebellum = ZeroCerebellum(cerebellum_options)
     with (serve_in_thread("brain", brain, metrics=False) as b, serve_in_thread("critic", critic, metrics=False) as c,
           serve_in_thread("cerebellum", cerebellum, metrics=False) as ce):
@@ -243,6 +243,30 @@ def test_critic_dies_robot_holds_and_episode_is_degraded(tmp_path: Path) -> None
                 summary = json.loads((Path(status.run_dir or "") / "summary.json").read_text())
                 assert summary["outcome"] == "degraded" and summary["degraded"][0]["service"] == "critic"
                 assert orch.health()["status"] == "ok"  # nothing crashed
+    run(main())
+
+
+class SlowCritic(WorldCritic):
+    """The toy world's Critic, 40 ms a verdict: slower than the agent's 5 ms frames."""
+
+    def evaluate(self, obs, subtask):  # noqa: ANN001, ANN201 - the interface's signature
+        time.sleep(0.04)
+        return super().evaluate(obs, subtask)
+
+
+def test_frames_a_busy_critic_never_judged_are_counted(tmp_path: Path) -> None:
+    async def main() -> None:
+        with stack(critic=SlowCritic()) as st:
+            async with running(config(st, tmp_path, time_limit_s=1.5), "slow1") as (orch, bot):
+                tid = await orch.start_task(TaskRequest(instruction=VOCAB.instruction, robot="slow1"))
+                status = await finish(orch, tid)
+                summary = json.loads((Path(status.run_dir or "") / "summary.json").read_text())
+                skipped, verdicts = summary["critic_frames_skipped"], summary["critic_evaluations"]
+                frames = metric("trisystem_observations_total", robot="slow1")
+                # about 8 frames arrive during each 40 ms verdict; none of those waiting out a Brain query count
+                assert verdicts >= 10 and skipped >= 3 * verdicts, summary
+                assert skipped + verdicts <= frames
+                assert metric("trisystem_critic_frames_skipped_total", robot="slow1") == skipped
     run(main())
 
 

@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import random
-import secrets
 import sys
 import tempfile
 import time
@@ -39,11 +38,10 @@ from pathlib import Path
 from typing import Any
 
 from trisystem.evaluation.agent_records import AgentRecords, held_still, hold_figures, quantiles, stale_actions
-from trisystem.evaluation.up_process import UpProcess
+from trisystem.evaluation.up_process import UpProcess, start_up
 from trisystem.launcher import (
     StackConfig,
     StackError,
-    free_ports,
     grpc_serving,
     http_json,
     orchestrator_up,
@@ -122,12 +120,9 @@ class ChaosRun:
     def __init__(self, config: ChaosConfig) -> None:
         self.config = config
         self.rng = random.Random(config.seed)
-        config.home.mkdir(parents=True, exist_ok=True)
-        brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
-        self.stack = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
-                                 critic_port=critic, home=config.home)
-        self.token = secrets.token_urlsafe(24)
         self.records = AgentRecords(config.home / "agent.jsonl")
+        self.stack = StackConfig(home=config.home)  # its ports once ``trisystem up`` is started
+        self.token = ""
         self.kills: list[Kill] = []
         self.episodes: list[Episode] = []
         self.deadline = time.monotonic() + config.max_s
@@ -157,14 +152,9 @@ class ChaosRun:
         return {**self._figures(time.monotonic() - t0, left_behind), "error": error}
 
     def _start_up(self) -> None:
-        s = self.stack
-        args = ["--brain-backend", "oracle", "--cerebellum-backend", "scripted", "--critic-backend", "oracle",
-                "--brain-port", str(s.brain_port), "--cerebellum-port", str(s.cerebellum_port),
-                "--critic-port", str(s.critic_port), "--http-port", str(s.http_port),
-                "--link-port", str(s.link_port), "--agent-log", str(self.records.path)]
-        env = dict(os.environ, TRISYSTEM_HOME=str(s.home), TRISYSTEM_TOKEN=self.token)
-        self.up = UpProcess(args, env, s.home)
-        self.up.wait_line(r"control panel", after=0.0, timeout=self.config.ready_timeout_s)
+        self.up, self.stack, self.token = start_up(
+            self.config.home, ["--brain-backend", "oracle", "--cerebellum-backend", "scripted", "--critic-backend",
+                               "oracle"], agent_log=self.records.path, ready_timeout_s=self.config.ready_timeout_s)
 
     def _server_kills(self) -> None:
         """Every server kill, in rounds of the three in random order, episodes one after another."""

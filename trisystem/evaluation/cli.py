@@ -1,14 +1,17 @@
-"""``trisystem eval episodes | table1 | table2 | chaos``: closed-loop episodes through the stack with any backends,
-scored from the twin's trace records (``closed_loop``, run by ``runner``); the paper's Table 1 (``tables``) and its
-Left-cup ablation (``table2``); faults injected through ``trisystem up`` (``chaos``). The learned models' own
-``eval`` commands are presets of ``eval episodes``."""
+"""``trisystem eval episodes | table1 | table2 | chaos | soak | load``: closed-loop episodes through the stack with
+any backends, scored from the twin's trace records (``closed_loop``, run by ``runner``); the paper's Table 1
+(``tables``) and its Left-cup ablation (``table2``); through ``trisystem up``: faults injected (``chaos``), many
+episodes in a row (``soak``), several robots at once (``load``). The learned models' own ``eval`` commands are
+presets of ``eval episodes``."""
 
 from __future__ import annotations
 
 import argparse
 
 from trisystem.evaluation.chaos import register_chaos
+from trisystem.evaluation.load import register_load
 from trisystem.evaluation.runner import add_episode_arguments, run_episodes
+from trisystem.evaluation.soak import register_soak
 from trisystem.evaluation.table2 import register_table2
 from trisystem.evaluation.tables import register_table1
 
@@ -33,3 +36,5 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     register_table1(sub)
     register_table2(sub)
     register_chaos(sub)
+    register_soak(sub)
+    register_load(sub)

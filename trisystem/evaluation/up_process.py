@@ -8,9 +8,11 @@ thread that started it (``die_with_parent``), and its children die with it.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import re
+import secrets
 import signal
 import subprocess
 import sys
@@ -19,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from trisystem.launcher import die_with_parent
+from trisystem.launcher import StackConfig, die_with_parent, free_ports
 
 _SPAWNED = re.compile(r"^trisystem:\s+(\S+)\s+pid (\d+)")
 _RESTARTED = re.compile(r"^trisystem: (\S+) restarted \(restart (\d+), pid (\d+)\)")
@@ -113,6 +115,41 @@ class UpProcess:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         return left
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--brain``, ``--cerebellum``, ``--critic``: the backends a harness asks ``trisystem up`` for."""
+    for service in ("brain", "cerebellum", "critic"):
+        parser.add_argument(f"--{service}", default=None, help=f"{service} backend (default: `trisystem up`'s)")
+
+
+def backend_flags(args: argparse.Namespace) -> tuple[str, ...]:
+    """The ``trisystem up`` flags of the backends ``add_backend_arguments`` parsed (none named: none)."""
+    return tuple(arg for service in ("brain", "cerebellum", "critic") if getattr(args, service)
+                 for arg in (f"--{service}-backend", getattr(args, service)))
+
+
+def start_up(home: Path, backends: list[str], *, robots: int = 1, agent_log: Path | None = None,
+             ready_timeout_s: float = 180.0) -> tuple[UpProcess, StackConfig, str]:
+    """``trisystem up`` with ``backends`` (its ``--*-backend`` flags) and ``robots`` twin agents on free loopback
+    ports, its runs under ``home``; returns once it announced its panel: the process, its ports and robot ids
+    (``StackConfig``) and the control token. ``TimeoutError`` if it is not ready in ``ready_timeout_s``."""
+    home.mkdir(parents=True, exist_ok=True)
+    brain, cerebellum, critic, http, link = free_ports(5, with_metrics=3)
+    stack = StackConfig(http_port=http, link_port=link, brain_port=brain, cerebellum_port=cerebellum,
+                        critic_port=critic, home=home, robots=robots, agent_log=agent_log)
+    token = secrets.token_urlsafe(24)
+    args = [*backends, "--brain-port", str(brain), "--cerebellum-port", str(cerebellum), "--critic-port",
+            str(critic), "--http-port", str(http), "--link-port", str(link), "--robots", str(robots)]
+    if agent_log is not None:
+        args += ["--agent-log", str(agent_log)]
+    up = UpProcess(args, dict(os.environ, TRISYSTEM_HOME=str(home), TRISYSTEM_TOKEN=token), home)
+    try:
+        up.wait_line(r"control panel", after=0.0, timeout=ready_timeout_s)
+    except TimeoutError:
+        up.stop()
+        raise
+    return up, stack, token
 
 
 def _running_trisystem(pid: int) -> bool:
