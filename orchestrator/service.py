@@ -84,8 +84,11 @@ class Orchestrator:
         self.vocab = vocabulary.load(self.config.task)
         self.hub = EventHub()
         self._links: dict[str, RobotLink] = {}
-        self._sessions: dict[str, Session] = {}
-        self._past: dict[str, TaskStatus] = {}  # tasks of the orchestrator's earlier runs, from the store
+        self._sessions: dict[str, Session] = {}  # running tasks
+        # Finished tasks, newest first: only their status. A finished session would keep its link, and with it
+        # the link's last observation (three raw frames), for as long as the task is listed. Those of the
+        # orchestrator's earlier runs come from the store.
+        self._past: dict[str, TaskStatus] = {}
         self._store: TaskStore | None = None
         self._runners: dict[str, asyncio.Task[TaskStatus]] = {}
         self._busy: dict[str, str] = {}  # robot -> running task id
@@ -236,21 +239,26 @@ class Orchestrator:
             return self.hub.subscribe(task_id)
         if task_id is None:
             raise ValueError("after needs a task_id: event numbers count within one task")
-        session = self._session(task_id)
-        return self.hub.subscribe(task_id, backlog=lambda: [e for e in session.status.events if e["seq"] > after])
+        status = self._past[task_id] if task_id in self._past else self._session(task_id).status
+        return self.hub.subscribe(task_id, backlog=lambda: [e for e in status.events if e["seq"] > after])
 
     def health(self) -> dict[str, Any]:
         """For ``/api/health``."""
         return {"status": "ok", "link_port": self.link_port, "robots": sorted(self._links),
-                "running": dict(self._busy), "tasks": len(self._sessions)}
+                "running": dict(self._busy), "tasks": len(self._sessions) + len(self._past)}
 
     # ----------------------------------------------------------------------------------------------- internals
     async def _run(self, session: Session) -> TaskStatus:
+        task_id = session.status.id
         try:
             return await session.run()
         finally:
-            if self._busy.get(session.robot) == session.status.id:
+            if self._busy.get(session.robot) == task_id:
                 del self._busy[session.robot]
+            self._past = {task_id: session.status, **self._past}
+            del self._sessions[task_id]
+            self._save(session.status)
+            self._runners.pop(task_id, None)
 
     def _home(self) -> Path:
         return self.config.home or trisystem_home()
@@ -283,10 +291,6 @@ class Orchestrator:
         return session
 
     def _forget_old_tasks(self) -> None:
-        finished = [tid for tid, r in self._runners.items() if r.done()]
-        for tid in finished[:max(0, len(self._sessions) - self.config.tasks_kept)]:
-            del self._sessions[tid]
-            del self._runners[tid]
         for tid in list(self._past)[max(0, self.config.tasks_kept - len(self._sessions)):]:
             del self._past[tid]
 

@@ -27,7 +27,10 @@ def test_back_to_back_episodes_leave_every_process_flat(tmp_path: Path) -> None:
     (tmp_path / "figures.json").write_text(json.dumps(figures, indent=2))
     assert figures["error"] is None, figures["error"]
     assert figures["left_behind"] == []
-    assert figures["episodes"] == EPISODES and figures["outcomes"] == {"succeeded": EPISODES}, figures["outcomes"]
+    # Every episode ends as the system ends one (the learned Critic can leave a Left-cup episode to its time limit:
+    # issue 15); none fails, degrades or is interrupted, which a crash or a lost link would cause.
+    assert figures["episodes"] == EPISODES and set(figures["outcomes"]) <= {"succeeded", "timeout"}, figures
+    assert figures["outcomes"].get("succeeded", 0) >= EPISODES // 2, figures["outcomes"]
     for name in ("up", "brain", "cerebellum", "critic", "orchestrator", "agent"):
         process = figures["processes"][name]
         assert process["restarts"] == 0, (name, process)

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -386,6 +388,26 @@ def test_consecutive_episodes_continue_the_epochs(tmp_path: Path) -> None:
                 assert len(bot.executed) > executed  # the second episode's chunks were executed
                 assert min(e for e, _ in bot.executed[executed:]) > first.epoch
                 assert bot.starts == 2
+    run(main())
+
+
+def test_a_finished_task_keeps_its_status_not_its_session(tmp_path: Path) -> None:
+    # A finished session holds its link and so the link's last frames: listing 500 tasks must not keep 500 of them.
+    async def main() -> None:
+        with stack() as st:
+            async with running(config(st, tmp_path), "kept1") as (orch, bot):
+                tid = await orch.start_task(TaskRequest(instruction=VOCAB.instruction, robot="kept1"))
+                session = weakref.ref(orch._sessions[tid])
+                status = await finish(orch, tid)
+                gc.collect()
+                assert session() is None
+                assert orch.task(tid) == status and status.state == "succeeded"
+                assert [t.id for t in orch.tasks()] == [tid] and orch.health()["tasks"] == 1
+                backlog = orch.subscribe(tid, after=0)
+                first = await anext(aiter(backlog))
+                assert first["seq"] == 1 and first["task"] == tid
+                await backlog.aclose()
+                assert (await orch.stop_task(tid)) == status
     run(main())
 
 

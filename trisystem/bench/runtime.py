@@ -6,8 +6,11 @@
      request is decoded and validated, the chunk encoded) with a backend that returns zeros;
    - through openpi's protocol: a ``websockets`` server that unpacks and packs with ``openpi_client.msgpack_numpy``,
      called by ``openpi_client``'s ``WebsocketClientPolicy`` exactly as openpi's robot clients do.
-   Both servers run in their own process, are measured in the same run with interleaved rounds, and the figure of
-   merit is the ratio of medians (ours / openpi; goal <= 1.0).
+   - through our contract over mutual TLS, as between hosts (``trisystem certs``: the server's TLS gate,
+     ``trisystem.tls_gate``, in front of the same server; the client presents its certificate): the cost of
+     securing the link.
+   Every server runs in its own process, all are measured in the same run with interleaved rounds, and the figure
+   of merit is the ratio of medians (ours / openpi; goal <= 1.0).
 2. **Jitter.** The agent's 20 Hz execute loop driving the twin while the stack runs an episode with the Critic
    evaluating every frame it can: the period error |T - 50 ms| p50/p99 (goal p99 <= 5 ms) and the overruns.
 
@@ -20,6 +23,8 @@ import asyncio
 import json
 import multiprocessing as mp
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,12 +82,15 @@ def _zero_cerebellum() -> Any:
     return ZeroCerebellum()
 
 
-def _serve_grpc(ready: Any, stop: Any) -> None:
+def _serve_grpc(ready: Any, stop: Any, pki: str | None = None) -> None:
     from services.common.server import ModelServer, ServerConfig, service_definition
+    from trisystem.tls import TLSConfig
+
+    tls = TLSConfig.in_directory(Path(pki), "cerebellum", mutual=True) if pki else None
 
     async def main() -> None:
         server = ModelServer(service_definition("cerebellum"), _zero_cerebellum(),
-                             ServerConfig(port=0, metrics=False))
+                             ServerConfig(port=0, metrics=False, tls=tls))
         await server.start()
         await server.wait_ready(30)
         ready.put(server.port)
@@ -124,11 +132,11 @@ def _serve_websocket(ready: Any, stop: Any) -> None:
 class _Server:
     """A benchmark server in a child process (spawned: no state shared with the client)."""
 
-    def __init__(self, target: Any) -> None:
+    def __init__(self, target: Any, *args: Any) -> None:
         ctx = mp.get_context("spawn")
         self._ready = ctx.Queue()
         self._stop = ctx.Event()
-        self._process = ctx.Process(target=target, args=(self._ready, self._stop), daemon=True)
+        self._process = ctx.Process(target=target, args=(self._ready, self._stop, *args), daemon=True)
         self._process.start()
         self.port = int(self._ready.get(timeout=120))
 
@@ -143,19 +151,24 @@ class _Server:
 
 
 class _GrpcClient:
-    def __init__(self, port: int, images: dict[str, np.ndarray], state: np.ndarray, subtask: str) -> None:
+    def __init__(self, port: int, images: dict[str, np.ndarray], state: np.ndarray, subtask: str,
+                 pki: Path | None = None) -> None:
         import grpc
 
         from robot_agent.link import MAX_MESSAGE_BYTES
         from trisystem import codec
         from trisystem.observation import RobotObservation
+        from trisystem.tls import TLSConfig
         from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc
 
         self._codec = codec
         self._pb = cerebellum_pb2
-        self._channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=[
-            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)])
+        options = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+                   ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
+        target = f"127.0.0.1:{port}"
+        self._channel = (grpc.insecure_channel(target, options=options) if pki is None else
+                         grpc.secure_channel(target, TLSConfig.in_directory(pki, "orchestrator").channel_credentials(),
+                                             options=options))
         self._stub = cerebellum_pb2_grpc.CerebellumStub(self._channel)
         self._obs = RobotObservation(images=images, state=state)
         self._subtask = subtask
@@ -196,13 +209,21 @@ def _quantiles(samples: list[float]) -> dict[str, float]:
 
 def transport(config: TransportConfig | None = None) -> dict[str, Any]:
     """Round-trip figures of both protocols and their ratio."""
+    from trisystem import certs
+
     cfg = config or TransportConfig()
     images, state = _payload(cfg.image_size)
-    grpc_server, ws_server = _Server(_serve_grpc), _Server(_serve_websocket)
+    pki = Path(tempfile.mkdtemp(prefix="trisystem-bench-pki-"))
+    certs.init_ca(pki)
+    for name in ("cerebellum", "orchestrator"):
+        certs.issue(pki, "server", name)
+    servers = [_Server(_serve_grpc), _Server(_serve_websocket), _Server(_serve_grpc, str(pki))]
+    grpc_server, ws_server, tls_server = servers
     clients: dict[str, Any] = {}
     try:
         clients = {"grpc": _GrpcClient(grpc_server.port, images, state, cfg.subtask),
-                   "openpi_websocket": _OpenpiClient(ws_server.port, images, state, cfg.subtask)}
+                   "openpi_websocket": _OpenpiClient(ws_server.port, images, state, cfg.subtask),
+                   "grpc_mutual_tls": _GrpcClient(tls_server.port, images, state, cfg.subtask, pki)}
         for client in clients.values():
             for _ in range(cfg.warmup):
                 out = client.infer()
@@ -220,14 +241,16 @@ def transport(config: TransportConfig | None = None) -> dict[str, Any]:
     finally:
         for client in clients.values():
             client.close()
-        grpc_server.close()
-        ws_server.close()
+        for server in servers:
+            server.close()
+        shutil.rmtree(pki, ignore_errors=True)
     out: dict[str, Any] = {name: _quantiles(s) for name, s in samples.items()}
     payload = sum(f.nbytes for f in images.values()) + state.nbytes
     out["payload_bytes"] = payload
     out["ratio_p50"] = out["grpc"]["p50_ms"] / out["openpi_websocket"]["p50_ms"]
     out["ratio_mean"] = out["grpc"]["mean_ms"] / out["openpi_websocket"]["mean_ms"]
     out["goal_ratio_max"] = 1.0
+    out["mutual_tls_over_plaintext_p50"] = out["grpc_mutual_tls"]["p50_ms"] / out["grpc"]["p50_ms"]
     return out
 
 
@@ -333,11 +356,12 @@ def run() -> dict[str, Any]:
     t = transport()
     print(f"transport, obs (3 raw {TransportConfig().image_size}² frames, {t['payload_bytes']} B) -> "
           f"({HORIZON},{ACTION_DIM}) chunk, loopback, {cores} cores:")
-    for name in ("grpc", "openpi_websocket"):
+    for name in ("grpc", "openpi_websocket", "grpc_mutual_tls"):
         q = t[name]
         print(f"  {name:<17} p50 {q['p50_ms']:.2f} ms  p90 {q['p90_ms']:.2f} ms  p99 {q['p99_ms']:.2f} ms  "
               f"(n={q['n']})")
-    print(f"  ratio ours/openpi: p50 {t['ratio_p50']:.2f}, mean {t['ratio_mean']:.2f} (goal <= 1.0)")
+    print(f"  ratio ours/openpi: p50 {t['ratio_p50']:.2f}, mean {t['ratio_mean']:.2f} (goal <= 1.0); mutual TLS "
+          f"/ plaintext p50 {t['mutual_tls_over_plaintext_p50']:.2f}")
     j = jitter()
     print(f"jitter, {j['control_hz']:.0f} Hz execute loop on the twin, critic '{j['critic_backend']}' running: "
           f"period error p50 {j['error_p50_ms']:.2f} ms, p99 {j['error_p99_ms']:.2f} ms (goal <= 5), "
