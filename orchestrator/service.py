@@ -38,6 +38,7 @@ from orchestrator.store import TaskStore
 from orchestrator.tasks import RobotBusy, RobotInfo, TaskRequest, TaskStatus, UnknownRobot, UnknownTask
 from orchestrator.uplink import Uplink, UplinkError, hello_of
 from trisystem import codec, defaults, vocabulary
+from trisystem.memory import release_free_memory
 from trisystem.tls import ROBOT_URI_PREFIX, TLSConfig
 from trisystem.tls_gate import TLSGate, log_refusal
 from trisystem.v1 import agent_pb2, agent_pb2_grpc
@@ -258,6 +259,7 @@ class Orchestrator:
             self._past = {task_id: session.status, **self._past}
             del self._sessions[task_id]
             self._save(session.status)
+            release_free_memory()  # the episode's frames (trisystem.memory)
             self._runners.pop(task_id, None)
 
     def _home(self) -> Path:

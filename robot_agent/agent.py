@@ -47,6 +47,7 @@ from robot_agent.records import ActionLog, ChunkRecord, HoldRecord, LinkRecord, 
 from robot_agent.robot import Robot
 from robot_agent.safety import ActionRejected
 from trisystem import codec, defaults
+from trisystem.memory import release_free_memory
 from trisystem.v1 import agent_pb2
 
 log = logging.getLogger(__name__)
@@ -243,6 +244,7 @@ class Agent:
         self.link.send_report(Report(kind=Report.RESET_DONE, epoch=epoch))
 
     def _start_episode(self, scenario: str, seed: int) -> None:
+        release_free_memory()  # the frames of the last episode (trisystem.memory); the robot is re-laid-out anyway
         try:
             self.robot.start_episode(scenario, seed)
         except Exception as e:

@@ -11,8 +11,6 @@ import argparse
 import importlib
 import sys
 
-from trisystem.memory import fix_mmap_threshold
-
 # command -> (module, one-line help)
 GROUPS: dict[str, tuple[str, str]] = {
     "up": ("trisystem.run", "start the whole stack on loopback (no Docker) and wait for health"),
@@ -49,7 +47,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     name = argv[0]
-    fix_mmap_threshold()  # before any frame is allocated (trisystem.memory)
     module = importlib.import_module(GROUPS[name][0])
     parser = argparse.ArgumentParser(prog=f"trisystem {name}", description=GROUPS[name][1])
     module.register(parser, name)

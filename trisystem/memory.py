@@ -1,13 +1,16 @@
-"""A fixed mmap threshold for glibc's allocator, so that memory a frame took goes back to the system when freed.
+"""Handing freed memory back to the system between episodes (glibc's ``malloc_trim``).
 
-Every process of the stack allocates and frees raw frames by the hundred kilobytes, twenty times a second, from
-several threads (gRPC's, the video encoder's, the report's). glibc serves blocks above its mmap threshold
-(128 KiB) with their own mapping, returned at ``free``; but after the first such block is freed it raises the
-threshold to that block's size, and from then on every frame comes from the heap arenas, which fragment and are
-trimmed only at their top. In a soak (``trisystem eval soak``) the orchestrator's main heap held 106 MB after 7
-episodes while Python's own objects were 70 MB and flat; with the threshold fixed it held 18 MB. ``mallopt`` fixes
-the threshold in the running process (and turns the adjustment off), as ``MALLOC_MMAP_THRESHOLD_=131072`` in its
-environment would.
+Every process that moves frames allocates and frees raw frames by the hundred kilobytes, twenty times a second, from
+several threads (gRPC's, the video encoder's, the report's). glibc serves blocks above its mmap threshold with their
+own mapping, returned at ``free``; but after the first such block is freed it raises the threshold to that block's
+size, and from then on frames come from the heap arenas, which fragment and are trimmed only at their top. In a
+soak (``trisystem eval soak``) the orchestrator's main heap held 106 MB after 7 episodes while Python's own objects
+were 70 MB and flat.
+
+Fixing the threshold (``mallopt(M_MMAP_THRESHOLD)``) stopped that, but a mapping and its page faults for every frame
+made a 450 kB round trip on loopback 2.3 times slower (2.3-2.7 ms -> 6.0-6.3 ms, ``make bench`` transport). So the
+orchestrator and the agent keep glibc's fast path and call ``malloc_trim(0)`` once an episode, which returns every
+free page of every arena, also from the middle of a heap.
 """
 
 from __future__ import annotations
@@ -16,19 +19,17 @@ import ctypes
 import ctypes.util
 import sys
 
-M_MMAP_THRESHOLD = -3  # malloc.h
-THRESHOLD_BYTES = 128 * 1024  # glibc's own starting value
 
-
-def fix_mmap_threshold(threshold: int = THRESHOLD_BYTES) -> bool:
-    """Fix glibc's mmap threshold at ``threshold`` bytes; False where the C library is not glibc (nothing done)."""
+def release_free_memory() -> bool:
+    """Return the allocator's free pages to the system (glibc's ``malloc_trim(0)``); False where the C library has
+    no such call (nothing done)."""
     if not sys.platform.startswith("linux"):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl and others have no mallopt
+        trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # musl and others have no malloc_trim
         return False
-    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
-    mallopt.restype = ctypes.c_int
-    return bool(mallopt(M_MMAP_THRESHOLD, threshold))
+    trim.argtypes = (ctypes.c_size_t,)
+    trim.restype = ctypes.c_int
+    trim(0)
+    return True

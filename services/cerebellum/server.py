@@ -7,6 +7,7 @@ their chunk ready. Nothing waits to fill a batch, so a lone robot pays nothing f
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import threading
 from dataclasses import dataclass
@@ -53,7 +54,8 @@ class CerebellumServicer(ModelServicer, cerebellum_pb2_grpc.CerebellumServicer):
         super().__init__(server)
         self._pending: list[_Pending] = []
         self._lock = threading.Lock()
-        self.batch_sizes: list[int] = []  # every batch the model ran (what the benchmark reads)
+        # The last batches the model ran (what the benchmark and tests read); bounded: a server runs for days.
+        self.batch_sizes: collections.deque[int] = collections.deque(maxlen=10_000)
 
     async def Act(self, request: cerebellum_pb2.ActRequest,
                   context: grpc.aio.ServicerContext) -> common_pb2.ActionChunk:

@@ -17,7 +17,9 @@ import pytest
 from trisystem.evaluation.soak import SoakConfig, run_soak
 
 EPISODES = int(os.environ.get("TRISYSTEM_SOAK_EPISODES", "12"))
-RSS_NOISE_PCT = 15.0  # over a dozen episodes the allocator's swings are of this size; the 50-episode run has 5 %
+# A process's RSS swings by ~25 MiB over a cycle of the four scenarios (the orchestrator's), so over a dozen episodes
+# only a gross leak shows; the 5 % goal is the 50-episode run's (results/reliability/soak.json).
+RSS_NOISE_PCT = 15.0
 
 
 @pytest.mark.slow
