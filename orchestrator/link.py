@@ -27,6 +27,8 @@ class RobotLink:
         self.peer = peer
         self.connected_at = time.time()
         self._heard = time.monotonic()  # when the agent last sent anything
+        self._frames = OBSERVATIONS.labels(robot=self.id)  # looked up once: every frame counts
+        self._frame_bytes = FRAME_BYTES.labels(robot=self.id, link="agent")
         self.latest: common_pb2.Observation | None = None
         # The highest plan epoch sent to or reported by this robot. The agent never lowers its epoch floor, so a
         # new episode (or a new connection of the same robot) must continue above it, never restart at 0.
@@ -48,8 +50,8 @@ class RobotLink:
     def deliver_observation(self, observation: common_pb2.Observation) -> None:
         """A new observation arrived: it becomes the latest."""
         self._heard = time.monotonic()
-        OBSERVATIONS.labels(robot=self.id).inc()
-        FRAME_BYTES.labels(robot=self.id, link="agent").inc(frame_bytes(observation))
+        self._frames.inc()
+        self._frame_bytes.inc(frame_bytes(observation))
         self.latest = observation
         self.epoch = max(self.epoch, int(observation.epoch_executing))
         if self.on_observation is not None:

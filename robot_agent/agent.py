@@ -67,8 +67,7 @@ class AgentConfig:
     stats_every_s: float = 1.0  # how often CONTROL_STATS goes up
     jpeg_quality: int | None = None  # None: raw frames (docs/architecture.md, "Data flow"); set for links between hosts
     log_path: Path | None = None  # JSON lines of every tick, for tests and offline checks
-    # Ticks kept in memory (5 min at 20 Hz, ≈4 MB); ``log_path`` keeps every one. At ≈0.7 kB a tick, the 7 h this
-    # once kept grew the agent by 0.6 MiB an episode (``trisystem eval soak``).
+    # Ticks kept in memory: 5 min at 20 Hz, ≈4 MB at ≈0.7 kB a tick (``log_path`` keeps every one).
     log_capacity: int = 6_000
     metrics_host: str = "127.0.0.1"
     metrics_port: int | None = None  # serve /metrics here (0 picks a free port); None: not served

@@ -30,7 +30,6 @@ import json
 import os
 import random
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -38,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from trisystem.evaluation.agent_records import AgentRecords, held_still, hold_figures, quantiles, stale_actions
-from trisystem.evaluation.up_process import UpProcess, start_up
+from trisystem.evaluation.up_process import UpProcess, emit_figures, harness_home, start_up
 from trisystem.launcher import (
     StackConfig,
     StackError,
@@ -370,17 +369,13 @@ def run_chaos(config: ChaosConfig) -> dict[str, Any]:
 
 
 def _chaos(args: argparse.Namespace) -> int:
-    home = Path(args.home) if args.home else Path(tempfile.mkdtemp(prefix="trisystem-chaos-"))
+    home = harness_home(args, "chaos")
     config = ChaosConfig(home=home, kills=args.kills, orchestrator_kills=args.orchestrator_kills, seed=args.seed,
                          scenario=args.scenario, max_s=args.max_seconds)
     print(f"trisystem eval chaos: {config.kills} kills of each model server, {config.orchestrator_kills} of the "
           f"orchestrator; logs and runs in {home}", file=sys.stderr, flush=True)
     figures = run_chaos(config)
-    text = json.dumps(figures, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    emit_figures(figures, args.json)
     return 0
 
 

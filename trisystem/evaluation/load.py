@@ -19,10 +19,8 @@ until one does not hold (that step says what broke) or ``max_robots``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
 import urllib.request
 from dataclasses import dataclass
@@ -33,7 +31,14 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from trisystem.evaluation.agent_records import AgentRecords, quantiles
 from trisystem.evaluation.proc_stats import sample
-from trisystem.evaluation.up_process import UpProcess, add_backend_arguments, backend_flags, start_up
+from trisystem.evaluation.up_process import (
+    UpProcess,
+    add_backend_arguments,
+    backend_flags,
+    emit_figures,
+    harness_home,
+    start_up,
+)
 from trisystem.launcher import StackConfig, StackError, http_json
 from trisystem.run import start_task
 
@@ -84,7 +89,7 @@ def _counters(url: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
 
 def _snapshot(stack: StackConfig, up: UpProcess) -> _Snapshot:
     cpu: dict[str, float] = {}
-    for name, pid in {"up": up.proc.pid, **up.pids}.items():
+    for name, pid in up.processes().items():
         try:
             cpu[name] = sample(pid).cpu_s
         except ProcessLookupError:
@@ -224,18 +229,14 @@ def run_load(config: LoadConfig) -> dict[str, Any]:
 
 
 def _load(args: argparse.Namespace) -> int:
-    home = Path(args.home) if args.home else Path(tempfile.mkdtemp(prefix="trisystem-load-"))
+    home = harness_home(args, "load")
     backends = backend_flags(args)
     config = LoadConfig(home=home, max_robots=args.max_robots, seconds=args.seconds, scenario=args.scenario,
                         backends=backends)
     print(f"trisystem eval load: up to {config.max_robots} robots on one stack; logs and runs in {home}",
           file=sys.stderr, flush=True)
     figures = run_load(config)
-    text = json.dumps(figures, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    emit_figures(figures, args.json)
     return 0 if figures["error"] is None else 1
 
 

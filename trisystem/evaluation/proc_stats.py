@@ -31,9 +31,10 @@ def sample(pid: int) -> ProcSample:
         status = dict(line.split(":", 1) for line in (proc / "status").read_text().splitlines() if ":" in line)
         fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
         open_files = len(os.listdir(proc / "fd"))
-    except FileNotFoundError as e:
+        rss_kib = int(status["VmRSS"].split()[0])
+    except (FileNotFoundError, KeyError) as e:  # gone, or a zombie (no memory left to report)
         raise ProcessLookupError(f"no process {pid}") from e
     # Fields after the command's closing parenthesis start at field 3 (state); utime and stime are fields 14, 15.
     cpu = (int(fields[11]) + int(fields[12])) / _TICKS
-    return ProcSample(pid=pid, rss_kib=int(status["VmRSS"].split()[0]), open_files=open_files,
+    return ProcSample(pid=pid, rss_kib=rss_kib, open_files=open_files,
                       threads=int(status["Threads"]), cpu_s=cpu)

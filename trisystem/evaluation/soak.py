@@ -18,14 +18,20 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from trisystem.evaluation.proc_stats import sample
-from trisystem.evaluation.up_process import UpProcess, add_backend_arguments, backend_flags, start_up
+from trisystem.evaluation.up_process import (
+    UpProcess,
+    add_backend_arguments,
+    backend_flags,
+    emit_figures,
+    harness_home,
+    start_up,
+)
 from trisystem.launcher import StackConfig, StackError
 from trisystem.run import start_task, wait_task
 
@@ -54,9 +60,8 @@ class SoakConfig:
 
 def _snapshot(up: UpProcess) -> dict[str, dict[str, Any]]:
     """Every process of the stack now: ``up`` and each child it reported."""
-    pids = {"up": up.proc.pid, **up.pids}
     out: dict[str, dict[str, Any]] = {}
-    for name, pid in pids.items():
+    for name, pid in up.processes().items():
         try:
             out[name] = sample(pid).__dict__
         except ProcessLookupError:
@@ -64,8 +69,9 @@ def _snapshot(up: UpProcess) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _run(config: SoakConfig, up: UpProcess, stack: StackConfig, token: str, log: Path) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
+def _run(config: SoakConfig, up: UpProcess, stack: StackConfig, token: str, log: Path,
+         rows: list[dict[str, Any]]) -> None:
+    """The episodes, each one's row appended to ``rows`` and ``log`` as it lands."""
     t0 = time.monotonic()
     for i in range(config.episodes):
         scenario, seed = SCENARIOS[i % len(SCENARIOS)], config.seed + i
@@ -89,7 +95,6 @@ def _run(config: SoakConfig, up: UpProcess, stack: StackConfig, token: str, log:
         rss = sum(p.get("rss_kib", 0) for p in row["processes"].values()) / 1024
         print(f"soak {i + 1}/{config.episodes} {scenario} seed {seed}: {task['state']} in {row['seconds']} s; "
               f"stack RSS {rss:.0f} MiB; ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
-    return rows
 
 
 def _trend_growth(values: list[float]) -> float:
@@ -145,10 +150,9 @@ def run_soak(config: SoakConfig) -> dict[str, Any]:
     error = None
     rows: list[dict[str, Any]] = []
     try:
-        rows = _run(config, up, stack, token, log)
+        _run(config, up, stack, token, log, rows)
     except StackError as e:  # the rows so far still make figures, with what stopped the run
         error = str(e)
-        rows = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     finally:
         left_behind = up.stop()
         (config.home / "up.log").write_text(up.output() + "\n")
@@ -159,18 +163,14 @@ def run_soak(config: SoakConfig) -> dict[str, Any]:
 
 
 def _soak(args: argparse.Namespace) -> int:
-    home = Path(args.home) if args.home else Path(tempfile.mkdtemp(prefix="trisystem-soak-"))
+    home = harness_home(args, "soak")
     backends = backend_flags(args)
     config = SoakConfig(home=home, episodes=args.episodes, baseline=args.baseline, seed=args.seed,
                         backends=backends)
     print(f"trisystem eval soak: {config.episodes} episodes through one stack; logs and runs in {home}",
           file=sys.stderr, flush=True)
     figures = run_soak(config)
-    text = json.dumps(figures, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    emit_figures(figures, args.json)
     return 0 if figures.get("error") is None else 1
 
 

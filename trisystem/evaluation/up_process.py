@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import re
 import secrets
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from trisystem.launcher import StackConfig, die_with_parent, free_ports
 
@@ -86,6 +89,11 @@ class UpProcess:
         with self._lock:
             return self.pids[name]
 
+    def processes(self) -> dict[str, int]:
+        """``up`` itself and each child it reported: name -> current pid."""
+        with self._lock:
+            return {"up": self.proc.pid, **self.pids}
+
     def kill(self, name: str) -> float:
         """SIGKILL child ``name``; the monotonic second it was sent."""
         pid = self.pid(name)
@@ -127,6 +135,20 @@ def backend_flags(args: argparse.Namespace) -> tuple[str, ...]:
     """The ``trisystem up`` flags of the backends ``add_backend_arguments`` parsed (none named: none)."""
     return tuple(arg for service in ("brain", "cerebellum", "critic") if getattr(args, service)
                  for arg in (f"--{service}-backend", getattr(args, service)))
+
+
+def harness_home(args: argparse.Namespace, name: str) -> Path:
+    """``--home``, or a new temporary directory for harness ``name``."""
+    return Path(args.home) if args.home else Path(tempfile.mkdtemp(prefix=f"trisystem-{name}-"))
+
+
+def emit_figures(figures: dict[str, Any], path: Path | None) -> None:
+    """Print a harness's figures as JSON, and write them to ``path`` too when given."""
+    text = json.dumps(figures, indent=2)
+    print(text)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
 
 
 def start_up(home: Path, backends: list[str], *, robots: int = 1, agent_log: Path | None = None,
