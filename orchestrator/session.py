@@ -25,6 +25,7 @@ from orchestrator import metrics
 from orchestrator.clients import ModelCallError, ModelClients
 from orchestrator.events import EventHub
 from orchestrator.link import RobotLink
+from orchestrator.pacing import Pacer
 from orchestrator.recorder import RunRecorder
 from orchestrator.scheduler import BrainQuery, Decision, Scheduler
 from orchestrator.session_config import SessionConfig
@@ -214,7 +215,7 @@ class Session:
     # ----------------------------------------------------------------------------------------------- System Three
     async def _critic_loop(self) -> None:
         """l.3-l.4 and the preemption: the Critic on the latest observation, asynchronously to the control path."""
-        period = 1.0 / self.config.critic_hz
+        pacer = Pacer(self.config.critic_hz)
         last_seen = 0
         counted_from: tuple[int, int] | None = None  # (frames, Brain queries) after the last good verdict
         backoff = self.config.backoff_initial_s
@@ -225,7 +226,7 @@ class Session:
 
         while True:
             await self._until(ready)
-            started = time.monotonic()
+            pacer.start(time.monotonic())
             seen, queries = self._obs_count, self._brain_queries
             try:
                 await self._judge()
@@ -239,7 +240,7 @@ class Session:
                 metrics.CRITIC_FRAMES_SKIPPED.labels(robot=self.robot).inc(seen - counted_from[0] - 1)
             counted_from = (seen, queries) if self._brain_queries == queries else None  # none if this one replanned
             last_seen = seen
-            await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+            await asyncio.sleep(pacer.wait_s(time.monotonic()))
 
     async def _judge(self) -> None:
         """One critic tick on the latest observation: V_t, y_t <- C(O_t, g_t) (l.4), the scheduler's l.5-l.15, and

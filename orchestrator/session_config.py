@@ -18,7 +18,7 @@ class SessionConfig:
     time_limit_s: float = 300.0
     low_water: int = 10  # request a chunk when the agent holds fewer actions than this
     horizon: int = 0  # chunk length H asked of the Cerebellum; 0 is the server's default
-    critic_hz: float = 20.0  # the critic loop's top rate (it runs slower when the Critic is slower)
+    critic_hz: float = 20.0  # the critic loop's top rate on average (it runs slower when the Critic is slower)
     start_timeout_s: float = 60.0  # StartEpisode -> EPISODE_STARTED
     reset_timeout_s: float = 30.0  # ResetRobot -> RESET_DONE
     backoff_initial_s: float = 0.2

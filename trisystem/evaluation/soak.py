@@ -6,11 +6,15 @@ the wall clock, on free loopback ports. Episodes cycle through the scenarios wit
 episode (its run folder complete) every process is sampled (``proc_stats``): ``trisystem up`` itself, the three
 model servers, the orchestrator and the agent. A row per episode goes to ``<home>/soak.jsonl`` as it lands.
 
-Figures (``soak_figures``): per process and quantity (resident memory, open files, threads) the value at the
-baseline episode and at the last, the growth between them in percent, and the growth the least-squares line through
-every episode from the baseline on gives over the same span (one noisy sample does not make a leak; a leak shows in
-both). Memory before the baseline is start-up: caches, lazy imports, the allocator reaching its working set. A
-process the supervisor restarted has a new pid; its figures then start at the restart, and the restart is counted.
+Figures (``soak_figures``): per process and quantity (resident memory, the anonymous part of it, open files,
+threads) the value at the baseline episode and at the last, the growth between them in percent, the growth between
+the mean of the first cycle of scenarios from the baseline on and the mean of the last cycle, and the growth the
+least-squares line through every episode from the baseline on gives over the same span. A process's memory after an
+episode depends on which scenario it was (the orchestrator's by up to 12 %: Scattered highest, Left cup lowest), and
+episodes 5 and 50 are not the same scenario, so the point figure alone would report a scenario as growth. A leak
+shows in the cycle means and the line alike; a quantity is over the limit when both are. Memory before the
+baseline is start-up: caches, lazy imports, the allocator reaching its working set. A process the supervisor
+restarted has a new pid; its figures then start at the restart, and the restart is counted.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from trisystem.launcher import StackConfig, StackError
 from trisystem.run import start_task, wait_task
 
 SCENARIOS = ("ordered", "scattered", "left_cup", "fallen")
-QUANTITIES = ("rss_kib", "open_files", "threads")
+QUANTITIES = ("rss_kib", "anon_kib", "open_files", "threads")
 GROWTH_LIMIT_PCT = 5.0
 
 
@@ -107,9 +111,20 @@ def _trend_growth(values: list[float]) -> float:
     return 100.0 * slope * (n - 1) / start if start else 0.0
 
 
-def soak_figures(rows: list[dict[str, Any]], baseline: int) -> dict[str, Any]:
-    """Per process and quantity: at the baseline episode, at the last, the growth between them and along the
-    fitted line (percent), and the process's restarts; ``over_limit`` lists each growth above 5 % in both."""
+def _cycle_growth(values: list[float], cycle: int) -> float | None:
+    """The growth, in percent, from the mean of the first ``cycle`` values to the mean of the last ``cycle``; None
+    with fewer than two cycles."""
+    if len(values) < 2 * cycle:
+        return None
+    first, last = sum(values[:cycle]) / cycle, sum(values[-cycle:]) / cycle
+    return 100.0 * (last - first) / first if first else 0.0
+
+
+def soak_figures(rows: list[dict[str, Any]], baseline: int, cycle: int = len(SCENARIOS)) -> dict[str, Any]:
+    """Per process and quantity: at the baseline episode, at the last, the growth between them, between the first
+    and last ``cycle`` episodes' means and along the fitted line (percent), and the process's restarts;
+    ``over_limit`` lists each quantity whose cycle growth (the point growth with fewer than two cycles) and line
+    growth are both above 5 %."""
     names = sorted({name for row in rows for name in row["processes"]})
     per_process: dict[str, Any] = {}
     over: list[str] = []
@@ -126,10 +141,12 @@ def soak_figures(rows: list[dict[str, Any]], baseline: int) -> dict[str, Any]:
                 figures[q] = {"n": len(values)}
                 continue
             point = 100.0 * (values[-1] - values[0]) / values[0] if values[0] else 0.0
+            cycled = _cycle_growth(values, cycle)
             trend = _trend_growth(values)
             figures[q] = {"first": values[0], "last": values[-1], "max": max(values), "growth_pct": round(point, 2),
+                          "cycle_growth_pct": None if cycled is None else round(cycled, 2),
                           "trend_growth_pct": round(trend, 2)}
-            if point > GROWTH_LIMIT_PCT and trend > GROWTH_LIMIT_PCT:
+            if (point if cycled is None else cycled) > GROWTH_LIMIT_PCT and trend > GROWTH_LIMIT_PCT:
                 over.append(f"{name} {q}")
         per_process[name] = figures
     outcomes: dict[str, int] = {}
@@ -137,7 +154,7 @@ def soak_figures(rows: list[dict[str, Any]], baseline: int) -> dict[str, Any]:
         outcomes[row["state"]] = outcomes.get(row["state"], 0) + 1
     return {"episodes": len(rows), "baseline_episode": baseline, "outcomes": outcomes,
             "twin_successes": sum(bool(r["twin_success"]) for r in rows), "processes": per_process,
-            "growth_limit_pct": GROWTH_LIMIT_PCT, "over_limit": over}
+            "cycle_episodes": cycle, "growth_limit_pct": GROWTH_LIMIT_PCT, "over_limit": over}
 
 
 def run_soak(config: SoakConfig) -> dict[str, Any]:
@@ -159,7 +176,8 @@ def run_soak(config: SoakConfig) -> dict[str, Any]:
     backends = next((line.text for line in up.lines if "processes ready in" in line.text), "")
     figures = soak_figures(rows, config.baseline) if len(rows) > config.baseline else {"episodes": len(rows)}
     return {**figures, "clock": "wall", "stack": backends.removeprefix("trisystem: "),
-            "seconds": round(time.monotonic() - t0, 1), "rows": str(log), "left_behind": left_behind, "error": error}
+            "seconds": round(time.monotonic() - t0, 1), "left_behind": left_behind, "error": error, "log": str(log),
+            "rows": rows}
 
 
 def _soak(args: argparse.Namespace) -> int:
