@@ -1,8 +1,12 @@
-"""``soak_figures``: growth from the baseline episode to the last, by point and by fitted line, restarts."""
+"""``soak_figures``: growth from the baseline episode to the last, by point, by cycle means and by fitted line,
+restarts; the rows kept out of the printed figures."""
 
 from __future__ import annotations
 
+import json
+
 from trisystem.evaluation.soak import soak_figures
+from trisystem.evaluation.up_process import emit_figures
 
 
 def _rows(rss: list[int], pids: list[int] | None = None, files: int = 10) -> list[dict]:
@@ -47,3 +51,10 @@ def test_a_scenario_cycle_is_no_growth_but_a_leak_under_it_is() -> None:
     leaking = soak_figures(_rows([r + 3 * i for i, r in enumerate(cycle * 12 + cycle[:2])]), baseline=5)
     assert leaking["processes"]["critic"]["rss_kib"]["cycle_growth_pct"] > 5
     assert "critic rss_kib" in leaking["over_limit"]
+
+
+def test_the_rows_go_to_the_file_but_not_to_the_screen(tmp_path, capsys) -> None:  # noqa: ANN001
+    figures = {"episodes": 2, "rows": [{"episode": 1}, {"episode": 2}]}
+    emit_figures(figures, tmp_path / "soak.json", not_printed=("rows",))
+    assert json.loads(capsys.readouterr().out) == {"episodes": 2}
+    assert json.loads((tmp_path / "soak.json").read_text()) == figures

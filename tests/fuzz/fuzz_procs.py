@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import statistics
 import subprocess
 import sys
 import time
@@ -25,28 +26,42 @@ from trisystem.launcher import free_ports, grpc_serving, http_json
 ROOT = Path(__file__).resolve().parents[2]
 FAST_CASES = 100
 SLOW_CASES = 1000
-CASES = [pytest.param(FAST_CASES, id="fast"), pytest.param(SLOW_CASES, id="slow", marks=pytest.mark.slow)]
-# Resident memory a server may gain between replays of a fuzz test's cases (``assert_no_leak``). Below what one
-# leaked request per case would cost (a base request is ~450 KiB: 100 cases, ~45 MiB per replay).
+# The slow cases and their nine replays (``assert_no_leak``) take the flow Cerebellum ~6 min on two cores.
+CASES = [pytest.param(FAST_CASES, id="fast"),
+         pytest.param(SLOW_CASES, id="slow", marks=[pytest.mark.slow, pytest.mark.timeout(1200)])]
+# Resident memory a server may gain between the measured replays of a fuzz test's cases (``assert_no_leak``): over
+# the two replays between the halves, what 8 KiB kept per request would cost at 1000 cases (a base request is
+# ~450 KiB).
 RSS_GROWTH_LIMIT_KIB = 16 * 1024
 # glibc raises its mmap threshold after freeing a large buffer and then keeps later frees of that size resident;
 # a fixed threshold makes RSS count what the server holds, not what glibc caches after a 12 MB frame.
 ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(1 << 20)}
+# Replays before the measured ones. The flow Cerebellum's median RSS over a replay rose 508, 518, 526, 526, 555,
+# 564 MiB in its first six and then stayed at 565-571 MiB for five more: its allocator reaching the working set of
+# these cases, not memory kept per request (that would go on growing by the same step every replay).
+WARMUP_REPLAYS = 5
+MEASURED_REPLAYS = 4
 
 
-def assert_no_leak(name: str, rss_kib: Callable[[], int], replay: Callable[[], None], replays: int = 4) -> None:
-    """Replay the cases ``replays`` times: the lowest RSS after the later half of the replays must stay within
-    ``RSS_GROWTH_LIMIT_KIB`` of the lowest after the first half. Memory kept per request grows the RSS on every
-    replay; without a leak a server's RSS after a replay swings by up to ~100 MiB (garbage collection, allocator
-    arenas), hence the minima. Growth over the fuzz run itself is no leak test either: a large case late in the run
-    (a long chunk, a big frame) raises the allocator's high-water mark once."""
-    after = []
-    for _ in range(replays):
-        replay()
-        after.append(rss_kib())
-    half = replays // 2
-    growth = min(after[half:]) - min(after[:half])
-    assert growth < RSS_GROWTH_LIMIT_KIB, f"{name} RSS grew {growth} KiB over {replays} replays of the cases: {after}"
+def assert_no_leak(name: str, rss_kib: Callable[[], int], replay: Callable[[Callable[[], None]], None]) -> None:
+    """Replay the cases ``WARMUP_REPLAYS`` times, then ``MEASURED_REPLAYS`` times; the lowest median RSS of the later
+    half of the measured replays must stay within ``RSS_GROWTH_LIMIT_KIB`` of the lowest of the first half.
+    ``replay`` runs the cases once and calls its argument after each case; a replay's figure is the median of the
+    RSS read then. Memory kept per request grows it by the same step every replay. The RSS after a single case
+    is no such figure: it swings by up to ~100 MiB with the last few cases (a big frame, a long chunk), garbage
+    collection and the allocator, while the median over a replay moves by a few MiB."""
+    def median_over_a_replay() -> float:
+        seen: list[int] = []
+        replay(lambda: seen.append(rss_kib()))
+        return statistics.median(seen)
+
+    for _ in range(WARMUP_REPLAYS):
+        replay(lambda: None)
+    medians = [median_over_a_replay() for _ in range(MEASURED_REPLAYS)]
+    half = MEASURED_REPLAYS // 2
+    growth = min(medians[half:]) - min(medians[:half])
+    assert growth < RSS_GROWTH_LIMIT_KIB, (f"{name} median RSS grew {growth:.0f} KiB over {MEASURED_REPLAYS} replays "
+                                           f"of the cases (after {WARMUP_REPLAYS} to warm up): {medians}")
 
 
 def fuzz_settings(cases: int) -> settings:

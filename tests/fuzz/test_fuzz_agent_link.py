@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import grpc
 import pytest
@@ -227,9 +227,10 @@ def test_agent_link_streams(orchestrator, twin_observation, cases: int) -> None:
         assert orchestrator.healthy(), f"orchestrator unhealthy:\n{orchestrator.log_tail()}"
         played.append(stream)
 
-    def replay() -> None:
+    def replay(after_each: Callable[[], None]) -> None:
         for stream in played:
             run_stream(channel, stream)
+            after_each()
 
     one()
     if cases >= SLOW_CASES:  # replays of 100 cases are too few to tell a leak from RSS noise

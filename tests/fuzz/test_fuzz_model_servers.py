@@ -6,7 +6,7 @@ flat. 100 cases per RPC here, 1000 under ``-m slow``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import grpc
 import pytest
@@ -80,9 +80,10 @@ def fuzz(server: ModelServerProcess, method: str, strategy: st.SearchStrategy[Ca
         assert server.serving(), f"{server.name} stopped serving:\n{server.log_tail()}"
         payloads.append(case.payload)
 
-    def replay() -> None:
+    def replay(after_each: Callable[[], None]) -> None:
         for payload in payloads:
             call(channel, method, payload)
+            after_each()
 
     one()
     if cases >= SLOW_CASES:  # replays of 100 cases are too few to tell a leak from RSS noise

@@ -188,7 +188,7 @@ def _soak(args: argparse.Namespace) -> int:
     print(f"trisystem eval soak: {config.episodes} episodes through one stack; logs and runs in {home}",
           file=sys.stderr, flush=True)
     figures = run_soak(config)
-    emit_figures(figures, args.json)
+    emit_figures(figures, args.json, not_printed=("rows",))
     return 0 if figures.get("error") is None else 1
 
 

@@ -142,13 +142,13 @@ def harness_home(args: argparse.Namespace, name: str) -> Path:
     return Path(args.home) if args.home else Path(tempfile.mkdtemp(prefix=f"trisystem-{name}-"))
 
 
-def emit_figures(figures: dict[str, Any], path: Path | None) -> None:
-    """Print a harness's figures as JSON, and write them to ``path`` too when given."""
-    text = json.dumps(figures, indent=2)
-    print(text)
+def emit_figures(figures: dict[str, Any], path: Path | None, *, not_printed: tuple[str, ...] = ()) -> None:
+    """Print a harness's figures as JSON (less the keys ``not_printed``: per-episode rows), and write all of them
+    to ``path`` too when given."""
+    print(json.dumps({k: v for k, v in figures.items() if k not in not_printed}, indent=2))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text + "\n")
+        path.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 def start_up(home: Path, backends: list[str], *, robots: int = 1, agent_log: Path | None = None,
