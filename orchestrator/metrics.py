@@ -18,9 +18,12 @@ from prometheus_client import (
     generate_latest,
 )
 
+from trisystem.memory import HeapCollector
+
 REGISTRY = CollectorRegistry(auto_describe=True)
 REGISTRY.register(PROCESS_COLLECTOR)
 REGISTRY.register(PLATFORM_COLLECTOR)
+HeapCollector(REGISTRY)
 
 # From 1 ms (a critic call on loopback) to 30 s (a real-weights VLM on CPU).
 RPC_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)

@@ -22,6 +22,8 @@ from wsgiref.simple_server import WSGIServer
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
 
+from trisystem.memory import HeapCollector
+
 REJECT_REASONS = ("malformed", "shape", "non_finite", "stale_epoch", "out_of_order", "elapsed")
 LIMITS = ("joint", "speed")
 DRY_CAUSES = ("exhausted", "flushed", "cleared")
@@ -34,6 +36,7 @@ class AgentMetrics:
 
     def __init__(self, robot: str) -> None:
         self.registry = CollectorRegistry(auto_describe=True)
+        HeapCollector(self.registry)
         rejected = Counter("trisystem_agent_chunks_rejected", "Action chunks the agent did not execute, by why",
                            ["robot", "reason"], registry=self.registry)
         limited = Counter("trisystem_agent_actions_limited", "Executed actions clamped by the safety filter, by "

@@ -79,7 +79,14 @@ class CerebellumServicer(ModelServicer, cerebellum_pb2_grpc.CerebellumServicer):
             self._run(batch)
         clock.seconds = entry.seconds
         if entry.error is not None:
-            raise entry.error
+            # Handed over, not kept: the error's traceback holds this frame, so an entry or a local that still held
+            # the error would make a cycle keeping the request (450 kB) until a full garbage collection. Fuzzed,
+            # that was 23 MiB of rejected requests after 1800 of them.
+            error, entry.error = entry.error, None
+            try:
+                raise error
+            finally:
+                del error
         assert entry.chunk is not None
         return entry.chunk
 

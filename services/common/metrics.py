@@ -16,6 +16,8 @@ from prometheus_client.gc_collector import GCCollector
 from prometheus_client.platform_collector import PlatformCollector
 from prometheus_client.process_collector import ProcessCollector
 
+from trisystem.memory import HeapCollector
+
 # The HTTP loop checks for shutdown this often (socketserver's 0.5 s default would eat half the stop budget).
 _POLL_SECONDS = 0.05
 
@@ -28,7 +30,8 @@ class ServerMetrics:
     """``trisystem_model_seconds{service}``, ``trisystem_server_requests_total{service,method,code}``,
     ``trisystem_server_ready{service}``, ``trisystem_server_info{service,backend,checkpoint_sha256,
     reads_privileged}`` (1 for the backend serving, once loaded) and ``trisystem_tls_refused_total{link,reason}``
-    (peers the TLS gate refused; ``link`` is the service), plus the process collectors."""
+    (peers the TLS gate refused; ``link`` is the service), plus the process collectors and the heap's
+    (``trisystem.memory.HeapCollector``)."""
 
     def __init__(self, service: str) -> None:
         self.service = service
@@ -36,6 +39,7 @@ class ServerMetrics:
         ProcessCollector(registry=self.registry)
         PlatformCollector(registry=self.registry)
         GCCollector(registry=self.registry)
+        HeapCollector(self.registry)
         self.model_seconds = Histogram(
             "trisystem_model_seconds", "Server-side model time per request, seconds", ["service"],
             buckets=MODEL_SECONDS_BUCKETS, registry=self.registry).labels(service=service)

@@ -234,4 +234,4 @@ def test_agent_link_streams(orchestrator, twin_observation, cases: int) -> None:
 
     one()
     if cases >= SLOW_CASES:  # replays of 100 cases are too few to tell a leak from RSS noise
-        assert_no_leak("orchestrator", orchestrator.rss_kib, replay)
+        assert_no_leak("orchestrator", orchestrator.memory, orchestrator.rss_kib, replay)

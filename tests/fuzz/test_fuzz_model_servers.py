@@ -87,7 +87,7 @@ def fuzz(server: ModelServerProcess, method: str, strategy: st.SearchStrategy[Ca
 
     one()
     if cases >= SLOW_CASES:  # replays of 100 cases are too few to tell a leak from RSS noise
-        assert_no_leak(server.name, server.rss_kib, replay)
+        assert_no_leak(server.name, server.memory, server.rss_kib, replay)
 
 
 def fuzz_raw(server: ModelServerProcess, methods: Sequence[tuple[str, bytes]], cases: int) -> None:
