@@ -34,9 +34,11 @@ CASES = [pytest.param(FAST_CASES, id="fast"),
          pytest.param(SLOW_CASES, id="slow", marks=[pytest.mark.slow, pytest.mark.timeout(1200)])]
 # What a process may gain between the measured replays of a fuzz test's cases (``assert_no_leak``), over the two
 # replays between the halves at 1000 cases: the allocator's bytes in use, 4 KiB kept per request; Python's blocks,
-# one kept per request; the resident set, a bound for what neither counter sees (a base request is ~450 KiB).
+# four kept per request (their floor swings by ~4500 with the garbage collector's timing: the scripted
+# Cerebellum's read 327386, 322985, 325064, 327049); the resident set, a bound for what neither counter sees (a
+# base request is ~450 KiB).
 HEAP_GROWTH_LIMIT_KIB = 8 * 1024
-PYTHON_BLOCKS_GROWTH_LIMIT = 2000
+PYTHON_BLOCKS_GROWTH_LIMIT = 8000
 RSS_GROWTH_LIMIT_KIB = 64 * 1024
 # glibc raises its mmap threshold after freeing a large buffer and then keeps later frees of that size resident;
 # a fixed threshold makes RSS count what the server holds, not what glibc caches after a 12 MB frame.

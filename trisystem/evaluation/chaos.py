@@ -315,8 +315,12 @@ class ChaosRun:
                 if kill.answered_at is not None:
                     kill.moving_at = self._first_action_after(kill.answered_at)
                 continue
+            # Up to the next kill of the same server: a kill that no call noticed must not be credited with the
+            # failure and the resume of a later one (the Brain, asked only on triggers, often misses a kill).
+            until = min((k.killed_at for k in self.kills if k.target == kill.target and k.killed_at > kill.killed_at),
+                        default=float("inf"))
             after = [r for r in traces.get(kill.task, []) if r.get("service") == kill.target
-                     and r["mono"] > kill.killed_at]
+                     and kill.killed_at < r["mono"] < until]
             kill.noticed = any(r["type"] == "rpc_error" for r in after)
             resume = next((r for r in after if r["type"] == "resume"), None)
             if resume is not None and kill.restarted_at is not None:
