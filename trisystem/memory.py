@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector, CollectorRegistry
 
 
+@functools.cache  # find_library runs ldconfig: once a process, not at every scrape
 def _libc_call(name: str) -> Any:
     """glibc's function ``name``, or None off Linux or where the C library lacks it (musl, old glibc)."""
     if not sys.platform.startswith("linux"):
