@@ -14,6 +14,7 @@ from services.cerebellum.backend import BACKENDS, ActInput
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
 from services.cerebellum.flow.data import FAULTY, frame_prompts
+from services.cerebellum.flow.train import TrainArgs
 from services.cerebellum.server import request_seed
 from services.common.backend import load_backend
 from services.common.testing import serve_in_thread
@@ -37,7 +38,10 @@ def _obs(seed: int = 0, truth: PrivilegedTruth | None = None) -> RobotObservatio
 def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint: Path) -> None:
     metrics = json.loads((checkpoint / "metrics.json").read_text())
     assert metrics["train_samples"] > 0 and metrics["final"]["epoch"] == 1
-    assert {"first_step_mae", "chunk_mae", "flow_loss"} <= set(metrics["final"]["val"])
+    val = metrics["final"]["val"]
+    assert {"first_step_mae", "chunk_mae", "flow_loss"} <= set(val)
+    assert set(val["by_prompt"]) <= set(metrics["train_samples_by_prompt"]) and val["by_prompt"]
+    assert sum(p["samples"] for p in val["by_prompt"].values()) == min(metrics["val_samples"], TrainArgs.max_val)
     assert (checkpoint / "trajectories.png").stat().st_size > 1000
     meta = json.loads((checkpoint / "flow.json").read_text())
     assert meta["val_episodes"] and set(meta["normalizer"]) == {"state_mean", "state_std", "action_mean",

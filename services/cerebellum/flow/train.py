@@ -30,11 +30,11 @@ class TrainArgs(RunArgs):
     max_val: int = 512
 
 
-def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) -> dict[str, float]:
+def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) -> dict[str, Any]:
     """Sampled chunks against the demonstrated ones on ``rows``: mean absolute joint error (rad; grippers in
     their normalized opening) at the first step and over the chunk, the mean change from one step of a sampled
-    chunk to the next (the demonstrations' own is ``demo_step_change``: what is above it is jitter), and the flow
-    loss."""
+    chunk to the next (the demonstrations' own is ``demo_step_change``: what is above it is jitter), the flow
+    loss, and the two errors per prompt (``by_prompt``: a subtask the policy cannot do shows here first)."""
     errs_first, errs_all, changes, demo_changes, losses = [], [], [], [], []
     g = torch.Generator().manual_seed(seed)
     chunk = policy.config.horizon * policy.config.action_dim
@@ -53,10 +53,14 @@ def chunk_errors(policy: P.Policy, s: Samples, rows: np.ndarray, seed: int = 0) 
                                         policy.texts([s.prompt[i] for i in r]))
             target = torch.from_numpy(policy.normalizer.target(s.chunk[r], s.state[r]))
             losses.append(float(policy.net.loss(cond, target, g)) * len(r))
-    return {"first_step_mae": float(np.concatenate(errs_first).mean()),
-            "chunk_mae": float(np.concatenate(errs_all).mean()), "step_change": float(np.concatenate(changes).mean()),
+    first, whole = np.concatenate(errs_first), np.concatenate(errs_all)
+    prompts = np.array([s.prompt[i] for i in rows])
+    by_prompt = {p: {"samples": int((prompts == p).sum()), "first_step_mae": float(first[prompts == p].mean()),
+                     "chunk_mae": float(whole[prompts == p].mean())} for p in sorted(set(prompts))}
+    return {"first_step_mae": float(first.mean()), "chunk_mae": float(whole.mean()),
+            "step_change": float(np.concatenate(changes).mean()),
             "demo_step_change": float(np.concatenate(demo_changes).mean()),
-            "flow_loss": float(sum(losses) / len(rows))}
+            "flow_loss": float(sum(losses) / len(rows)), "by_prompt": by_prompt}
 
 
 def train(args: TrainArgs) -> dict[str, Any]:
@@ -90,6 +94,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     def metrics(history: list[dict[str, Any]]) -> dict[str, Any]:
         return {"recipe": cfg.name, "parameters": policy.num_parameters(), "seed": args.seed,
                 "train_samples": len(tr), "val_samples": len(va) if va is not None else 0,
+                "train_samples_by_prompt": {p: tr.prompt.count(p) for p in sorted(set(tr.prompt))},
                 "phrasing": cfg.train.phrasing, "source": cfg.train.source,
                 "left_arm_bowls": cfg.train.left_arm_bowls, "prompts": policy.texts.texts, "epochs": history,
                 "final": history[-1] if history else {}}
