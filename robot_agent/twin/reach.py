@@ -9,6 +9,8 @@ import numpy as np
 
 from robot_agent.twin import kinematics, rotations, scene
 
+TURN_SPEED = 1.2  # rad/s, as the tableware expert turns a held cup (a turn in one step throws what the hand holds)
+
 
 class Reacher:
     """Straight-line moves of an arm's grasp centre at a bounded speed, the other arm held where it is."""
@@ -40,16 +42,19 @@ class Reacher:
         return cfg.q.copy()
 
     def move(self, state: np.ndarray, arm: str, pos: np.ndarray, rot: np.ndarray, gripper: float,
-             speed: float = 0.1) -> list[np.ndarray]:
+             speed: float = 0.1, turn_speed: float = TURN_SPEED) -> list[np.ndarray]:
         """Joint targets (14,) taking ``arm``'s grasp centre from where ``state`` has it to ``pos`` / ``rot`` in a
-        straight line at ``speed`` (m/s), its gripper ramped to ``gripper``; at least one target."""
+        straight line at ``speed`` (m/s) and turning at ``turn_speed`` (rad/s) at most, its gripper ramped to
+        ``gripper``; at least one target."""
         state = np.asarray(state, dtype=np.float64)
         kinematics.set_state(self.model, self.data, self.idx, state)
         q = self.data.qpos.copy()
         start = kinematics.grasp_frames(state)[arm]
         k = scene.ARMS.index(arm)
         g0 = float(state[7 * k + 6])
-        n = max(1, int(np.ceil(np.linalg.norm(np.asarray(pos) - start.position) / speed / self.dt)))
+        turn = rotations.angle_between(start.rotation, np.asarray(rot))
+        n = max(1, int(np.ceil(max(np.linalg.norm(np.asarray(pos) - start.position) / speed, turn / turn_speed)
+                               / self.dt)))
         r0, r1 = rotations.quat(start.rotation), rotations.quat(rot)
         out = []
         for i in range(1, n + 1):
