@@ -127,8 +127,9 @@ class ExpertPlanner:
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         horizon = int(horizon)
+        letting_go = self._holding_placed(state, truth)
         if subtask == self.vocab.terminal:
-            return self._go_home(state, None, horizon, "done")
+            return self._go_home(state, None, horizon, "done", letting_go)
         sub = self.vocab.get(subtask)
         base = self.vocab.base_of(subtask)
         arm = task.subtask_arm(sub, truth, state)
@@ -138,8 +139,8 @@ class ExpertPlanner:
         else:
             wps = self._pick_place(sub, base, truth, frames[arm], arm, miss_grasp)
         if wps is None:
-            return self._go_home(state, arm, horizon, "withdraw")
-        return self._execute(state, arm, wps, horizon)
+            return self._go_home(state, arm, horizon, "withdraw", letting_go)
+        return self._execute(state, arm, wps, horizon, letting_go)
 
     # ---- pick and place ------------------------------------------------------------------------------------
     def _roles(self, sub: Subtask, base: Subtask, truth: PrivilegedTruth, arm: str) -> tuple[str, str]:
@@ -415,14 +416,24 @@ class ExpertPlanner:
         q[adr] += np.clip(err, -self.config.home_speed * self.dt, self.config.home_speed * self.dt)
         return q
 
-    def _holding(self, state: np.ndarray) -> dict[str, bool]:
-        """Arms whose gripper is closed on something (neither open nor shut on nothing)."""
-        return {a: 0.05 < float(state[7 * k + 6]) < HELD_MAX_OPENING for k, a in enumerate(scene.ARMS)}
+    def _holding(self, state: np.ndarray, letting_go: frozenset[str] = frozenset()) -> dict[str, bool]:
+        """Arms whose gripper is closed on something (neither open nor shut on nothing) they still carry."""
+        return {a: 0.05 < float(state[7 * k + 6]) < HELD_MAX_OPENING and a not in letting_go
+                for k, a in enumerate(scene.ARMS)}
 
-    def _execute(self, state: np.ndarray, arm: str, wps: list[Waypoint], horizon: int) -> Plan:
+    def _holding_placed(self, state: np.ndarray, truth: PrivilegedTruth) -> frozenset[str]:
+        """Arms still closed on an object whose goal already holds. A Critic may call a subtask done the moment the
+        object rests in place, before the release; carrying it on to the parking spot would undo the goal, so
+        such an arm opens where it is (and keeps still while it opens) instead."""
+        placed = [n for obj, ok in task.goal_checks(truth).items() if ok
+                  for n in (CUPS if obj == "cup" else (obj,))]
+        return frozenset(a for n in placed if (a := task.holding_arm(truth, state, [n])) is not None)
+
+    def _execute(self, state: np.ndarray, arm: str, wps: list[Waypoint], horizon: int,
+                 letting_go: frozenset[str] = frozenset()) -> Plan:
         q = self._qpos_from_state(state)
         other = scene.ARMS[1 - scene.ARMS.index(arm)]
-        holding = self._holding(state)
+        holding = self._holding(state, letting_go)
         grips = {a: float(state[7 * k + 6]) for k, a in enumerate(scene.ARMS)}
         grips[other] = CLOSED if holding[other] else OPEN
         frames = kinematics.grasp_frames(state)
@@ -439,7 +450,8 @@ class ExpertPlanner:
                 p = pos + s * (wp.position - pos)
                 rq = rotations.slerp(r0, r1, s)
                 q = self._ik_step(arm, q, p, rq)
-                q = self._idle_arm_step(q, other, holding[other])
+                if other not in letting_go or len(actions) >= self.config.open_steps:
+                    q = self._idle_arm_step(q, other, holding[other])
                 grips[arm] = g_prev + s * (wp.gripper - g_prev)
                 actions.append(self._action(q, grips))
                 phases.append(wp.phase)
@@ -448,26 +460,31 @@ class ExpertPlanner:
             pos, rot, g_prev = wp.position, wp.rotation, wp.gripper
         # the script is done: withdraw to home for the rest of the chunk
         holding[arm] = False
-        rest = self._go_home_from(q, grips, holding, horizon - len(actions))
+        rest = self._go_home_from(q, grips, holding, horizon - len(actions),
+                                  {other: self.config.open_steps - len(actions)} if other in letting_go else {})
         actions += rest
         phases += ["withdraw"] * len(rest)
         return Plan(np.asarray(actions, dtype=np.float32), tuple(phases), arm)
 
     def _go_home_from(self, q: np.ndarray, grips: dict[str, float], holding: dict[str, bool],
-                      n: int) -> list[np.ndarray]:
+                      n: int, still: dict[str, int] | None = None) -> list[np.ndarray]:
+        """``n`` steps of both arms going home; an arm in ``still`` keeps still that many steps first (opening)."""
         out = []
         grips = {a: CLOSED if holding[a] else OPEN for a in grips}
-        for _ in range(n):
+        still = still or {}
+        for i in range(n):
             for a in scene.ARMS:
-                q = self._idle_arm_step(q, a, holding[a])
+                if i >= still.get(a, 0):
+                    q = self._idle_arm_step(q, a, holding[a])
             out.append(self._action(q, grips))
         return out
 
-    def _go_home(self, state: np.ndarray, arm: str | None, horizon: int, phase: str) -> Plan:
+    def _go_home(self, state: np.ndarray, arm: str | None, horizon: int, phase: str,
+                 letting_go: frozenset[str] = frozenset()) -> Plan:
         q = self._qpos_from_state(state)
         grips = {a: float(state[7 * k + 6]) for k, a in enumerate(scene.ARMS)}
-        holding = self._holding(state)
+        holding = self._holding(state, letting_go)
         if arm is not None:
             holding[arm] = False  # the subtask is done with this arm: let go
-        acts = self._go_home_from(q, grips, holding, horizon)
+        acts = self._go_home_from(q, grips, holding, horizon, dict.fromkeys(letting_go, self.config.open_steps))
         return Plan(np.asarray(acts, dtype=np.float32), (phase,) * horizon, arm or "")

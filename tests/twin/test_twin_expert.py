@@ -93,3 +93,33 @@ def test_arm_explicit_subtasks_are_served_by_the_named_arm(env: TablewareEnv, pl
                                 config=EpisodeConfig(arm_explicit=True))
     assert result.success
     assert all(vocab.get(s.subtask).arm for s in result.segments)
+
+
+def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: TablewareEnv, planner: ExpertPlanner,
+                                                                      vocab: Vocabulary) -> None:
+    """A Critic may call the large bowl done once it rests on the plate, before the release; the next subtask's
+    plan (here served by the other arm) must open that gripper in place, not park the bowl off the plate."""
+    from robot_agent.twin.expert import HELD_MAX_OPENING
+
+    large, small = (s.text for s in vocab.subtasks[:2])
+    env.reset("scattered", 1)
+    arm = task.subtask_arm(vocab.get(large), env.truth(), env.state())
+    grip = 7 * scene.ARMS.index(arm) + 6
+
+    def placed_but_gripped() -> bool:
+        return task.large_bowl_on_plate(env.truth()) and env.state()[grip] < HELD_MAX_OPENING
+
+    for _ in range(60):
+        for a in planner.plan_chunk(env.state(), env.truth(), large, 10):
+            env.step(a)
+            if placed_but_gripped():
+                break
+        if placed_but_gripped():
+            break
+    assert placed_but_gripped()
+    assert task.subtask_arm(vocab.get(small), env.truth(), env.state()) != arm  # the other arm takes over
+    for _ in range(4):
+        for a in planner.plan_chunk(env.state(), env.truth(), small, 25):
+            env.step(a)
+    assert task.large_bowl_on_plate(env.truth())
+    assert env.state()[grip] > HELD_MAX_OPENING  # let go
