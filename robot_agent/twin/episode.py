@@ -20,7 +20,6 @@ from robot_agent.twin import task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
-from robot_agent.twin.tableware import CUPS
 from trisystem import vocabulary
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
@@ -184,7 +183,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                     action = action + noise
                     frame_fault = "jitter"
                 if fault == "drop" and plan.phases[max(i - 1, 0)] in ("lift", "carry"):
-                    obj_z = max(truth.pose(n).position[2] for n in _moved(subtask, vocab, truth))
+                    obj_z = max(truth.pose(n).position[2] for n in task.subtask_objects(vocab.base_of(subtask)))
                     if attempt.dropped or obj_z > 0.02:
                         if not attempt.dropped:
                             attempt.dropped = True
@@ -245,8 +244,3 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         states=np.asarray(states, dtype=np.float32).reshape(-1, 14),
         actions=np.asarray(actions, dtype=np.float32).reshape(-1, 14), push_frame=push_frame)
 
-
-def _moved(subtask: str, vocab: Vocabulary, truth: PrivilegedTruth) -> tuple[str, ...]:
-    """Objects a subtask may lift (for the drop fault's height check)."""
-    base = vocab.base_of(subtask)
-    return CUPS if base.object == "cup" else (base.object,)

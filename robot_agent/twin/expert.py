@@ -425,8 +425,7 @@ class ExpertPlanner:
         """Arms still closed on an object whose goal already holds. A Critic may call a subtask done the moment the
         object rests in place, before the release; carrying it on to the parking spot would undo the goal, so
         such an arm opens where it is (and keeps still while it opens) instead."""
-        placed = [n for obj, ok in task.goal_checks(truth).items() if ok
-                  for n in (CUPS if obj == "cup" else (obj,))]
+        placed = [n for obj, ok in task.goal_checks(truth).items() if ok for n in task.goal_objects(obj)]
         return frozenset(a for n in placed if (a := task.holding_arm(truth, state, [n])) is not None)
 
     def _execute(self, state: np.ndarray, arm: str, wps: list[Waypoint], horizon: int,
@@ -434,6 +433,7 @@ class ExpertPlanner:
         q = self._qpos_from_state(state)
         other = scene.ARMS[1 - scene.ARMS.index(arm)]
         holding = self._holding(state, letting_go)
+        still = dict.fromkeys(letting_go, self.config.open_steps)
         grips = {a: float(state[7 * k + 6]) for k, a in enumerate(scene.ARMS)}
         grips[other] = CLOSED if holding[other] else OPEN
         frames = kinematics.grasp_frames(state)
@@ -450,7 +450,7 @@ class ExpertPlanner:
                 p = pos + s * (wp.position - pos)
                 rq = rotations.slerp(r0, r1, s)
                 q = self._ik_step(arm, q, p, rq)
-                if other not in letting_go or len(actions) >= self.config.open_steps:
+                if len(actions) >= still.get(other, 0):
                     q = self._idle_arm_step(q, other, holding[other])
                 grips[arm] = g_prev + s * (wp.gripper - g_prev)
                 actions.append(self._action(q, grips))
@@ -460,19 +460,18 @@ class ExpertPlanner:
             pos, rot, g_prev = wp.position, wp.rotation, wp.gripper
         # the script is done: withdraw to home for the rest of the chunk
         holding[arm] = False
-        rest = self._go_home_from(q, grips, holding, horizon - len(actions),
-                                  {other: self.config.open_steps - len(actions)} if other in letting_go else {})
+        rest = self._go_home_from(q, grips, holding, horizon - len(actions), still, start=len(actions))
         actions += rest
         phases += ["withdraw"] * len(rest)
         return Plan(np.asarray(actions, dtype=np.float32), tuple(phases), arm)
 
     def _go_home_from(self, q: np.ndarray, grips: dict[str, float], holding: dict[str, bool],
-                      n: int, still: dict[str, int] | None = None) -> list[np.ndarray]:
-        """``n`` steps of both arms going home; an arm in ``still`` keeps still that many steps first (opening)."""
+                      n: int, still: dict[str, int], start: int = 0) -> list[np.ndarray]:
+        """``n`` steps of both arms going home, the chunk's steps ``start`` on; an arm in ``still`` keeps still
+        until that step of the chunk (it is opening)."""
         out = []
         grips = {a: CLOSED if holding[a] else OPEN for a in grips}
-        still = still or {}
-        for i in range(n):
+        for i in range(start, start + n):
             for a in scene.ARMS:
                 if i >= still.get(a, 0):
                     q = self._idle_arm_step(q, a, holding[a])

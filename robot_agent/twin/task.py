@@ -155,9 +155,14 @@ def holding_arm(truth: PrivilegedTruth, state: np.ndarray, names: Sequence[str])
     return None
 
 
+def goal_objects(goal: str) -> tuple[str, ...]:
+    """The objects a goal of ``goal_checks`` names ("cup": either cup)."""
+    return CUPS if goal == "cup" else (goal,)
+
+
 def subtask_objects(sub: Subtask) -> tuple[str, ...]:
     """The objects a subtask may move."""
-    return CUPS if sub.object == "cup" else (sub.object,)
+    return goal_objects(sub.object)
 
 
 def subtask_arm(sub: Subtask, truth: PrivilegedTruth, state: np.ndarray | None = None) -> str:

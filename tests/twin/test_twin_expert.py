@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -109,11 +112,12 @@ def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: Table
     def placed_but_gripped() -> bool:
         return task.large_bowl_on_plate(env.truth()) and env.state()[grip] < HELD_MAX_OPENING
 
-    for _ in range(60):
-        for a in planner.plan_chunk(env.state(), env.truth(), large, 10):
-            env.step(a)
-            if placed_but_gripped():
-                break
+    def large_bowl_plan() -> Iterator[np.ndarray]:
+        while True:
+            yield from planner.plan_chunk(env.state(), env.truth(), large, 10)
+
+    for a in itertools.islice(large_bowl_plan(), 600):  # stopped at the first tick the Critic could call it done
+        env.step(a)
         if placed_but_gripped():
             break
     assert placed_but_gripped()
