@@ -206,14 +206,20 @@ def port_free(host: str, port: int) -> bool:
 
 
 def free_ports(n: int, host: str = "127.0.0.1", with_metrics: int = 0) -> list[int]:
-    """``n`` ports free right now; the first ``with_metrics`` also have port + 1000 free (model servers)."""
+    """``n`` ports free right now; the first ``with_metrics`` also have port + 1000 free (model servers).
+
+    No chosen port is another one's metrics port: a collision there put a model server's Prometheus endpoint on
+    the orchestrator's HTTP port in one CI run.
+    """
     rng = random.Random()
     out: list[int] = []
+    taken: set[int] = set()
     while len(out) < n:
         p = rng.randrange(20000, 40000)
         need = [p, p + defaults.METRICS_OFFSET] if len(out) < with_metrics else [p]
-        if p not in out and all(port_free(host, q) for q in need):
+        if taken.isdisjoint(need) and all(port_free(host, q) for q in need):
             out.append(p)
+            taken.update(need)
     return out
 
 

@@ -124,3 +124,18 @@ def test_missing_certificates_are_named_with_the_commands_that_make_them(tmp_pat
     for command in ("trisystem certs init --dir", "trisystem certs issue server brain --dir",
                     "trisystem certs issue robot twin-0 --dir"):
         assert command in str(refused.value)
+
+
+def test_no_chosen_port_is_another_ones_metrics_port(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The draw offers metrics ports (a model port + 1000) as later ports; they must be skipped."""
+    draws = iter([30000, 31000, 30500, 31500, 32000, 33000, 34000, 35000])
+
+    class Draws:
+        def randrange(self, start: int, stop: int) -> int:
+            return next(draws)
+
+    monkeypatch.setattr("trisystem.launcher.random.Random", Draws)
+    monkeypatch.setattr("trisystem.launcher.port_free", lambda host, port: True)
+    ports = free_ports(5, with_metrics=3)
+    metrics = {p + 1000 for p in ports[:3]}
+    assert len(set(ports)) == 5 and metrics.isdisjoint(ports), ports
