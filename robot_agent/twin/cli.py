@@ -14,6 +14,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from robot_agent.twin.takeover import TakeoverConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
@@ -182,19 +186,22 @@ def recorded_pairs(out: Path) -> set[tuple[str, int]]:
 
 def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, fault_rate: float = 0.0,
             cups_right_only: bool = False, append: bool = False, max_steps: int | None = None,
-            progress: bool = True, resume: bool = False, batch: int = 10) -> CollectSummary:
+            progress: bool = True, resume: bool = False, batch: int = 10,
+            takeover: TakeoverConfig | None = None) -> CollectSummary:
     """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
 
     Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
     once the episode ran) are attached before the episode's rows are written. Each finished episode is in the
     dataset at once, so a collection killed midway keeps every finished episode (``DatasetWriter``); the writer is
     closed every ``batch`` episodes, and each batch's episodes share files. ``resume`` skips the (scenario, seed)
-    pairs the dataset already holds and appends the rest.
+    pairs the dataset already holds and appends the rest. With ``takeover``, the Cerebellum server it names drives
+    the start of some first attempts (``robot_agent.twin.takeover``).
     """
     from tqdm import tqdm
 
     from robot_agent.twin.env import TablewareEnv, TwinConfig
     from robot_agent.twin.episode import FaultConfig, run_expert_episode
+    from robot_agent.twin.takeover import PolicyDriver
     from trisystem.dataset.columns import DatasetConfig
     from trisystem.dataset.writer import DatasetWriter
 
@@ -214,6 +221,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
     episode_config = _episode_config(max_steps)
+    driver = PolicyDriver(takeover) if takeover is not None else None
     config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
                            image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names))
     t0 = time.perf_counter()
@@ -231,7 +239,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
                                          subtask=step.subtask, fault=step.fault)
 
                         result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
-                                                    config=episode_config)
+                                                    config=episode_config, driver=driver)
                         # anomaly flags are known only once each segment ended
                         writer.set_labels(result.subtasks, result.anomaly, result.faults)
                         writer.end_episode(**episode_metadata(result, fault_rate, cups_right_only))
@@ -242,14 +250,20 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
                     written_frames += writer.num_frames - first_frames
     finally:
         env.close()
+        if driver is not None:
+            driver.close()
     return CollectSummary(out=out, episodes=written_episodes, frames=written_frames, success=success,
                           seconds=time.perf_counter() - t0, skipped=len(done))
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
+    from robot_agent.twin.takeover import TakeoverConfig
+
     summary = collect(args.out, scenarios_of(args.scenario), args.episodes, args.seed_start, args.faults,
                       args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress,
-                      resume=args.resume, batch=args.batch)
+                      resume=args.resume, batch=args.batch,
+                      takeover=TakeoverConfig(args.takeover, args.takeover_rate, tuple(args.takeover_frames))
+                      if args.takeover else None)
     rate = summary.episodes / summary.seconds * 60 if summary.seconds else 0.0
     skipped = f", {summary.skipped} already there" if summary.skipped else ""
     print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes{skipped}) "
@@ -311,6 +325,13 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                    help="skip the (scenario, seed) pairs DIR already holds and append the rest")
     p.add_argument("--batch", type=_positive_int, default=10, metavar="N",
                    help="episodes that share the dataset's files (a killed collection keeps every finished one)")
+    p.add_argument("--takeover", default="", metavar="HOST:PORT",
+                   help="a Cerebellum server that drives the start of some first attempts before the expert takes "
+                        "over (recoveries from a learned policy's states; its frames are labelled 'policy')")
+    p.add_argument("--takeover-rate", type=_rate, default=0.5, metavar="RATE",
+                   help="share of fault-free first attempts the policy starts (default 0.5)")
+    p.add_argument("--takeover-frames", type=_positive_int, nargs=2, default=(40, 200), metavar=("LO", "HI"),
+                   help="frames the policy drives, drawn in [LO, HI] (default 40 200: 2-10 s)")
     p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",

@@ -20,7 +20,9 @@ from robot_agent.twin import task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
+from robot_agent.twin.takeover import PolicyDriver
 from trisystem import vocabulary
+from trisystem.dataset.columns import POLICY_FAULT
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
 
@@ -104,23 +106,27 @@ class _Attempt:
         self.hesitation_left = 0
         self.hesitation_at = -1
         self.dropped = False
+        self.fallen_before: set[str] = set()  # objects already down when the attempt began
 
 
 def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: FaultConfig | None = None,
                        on_step: Callable[[StepRecord], None] | None = None,
                        config: EpisodeConfig | None = None, planner: ExpertPlanner | None = None,
-                       vocab: Vocabulary | None = None) -> EpisodeResult:
+                       vocab: Vocabulary | None = None, driver: PolicyDriver | None = None) -> EpisodeResult:
     """Run the scripted expert on ``scenario``/``seed`` until the task is done or ``max_steps``.
 
     Faults (when ``faults`` is given) are drawn from a generator seeded by (seed, scenario), so the same call
-    gives the same episode. ``on_step`` gets a ``StepRecord`` per control step (frames present when the env
-    renders), so a recorder can stream video without holding the episode in memory.
+    gives the same episode. With a ``driver``, a fault-free first attempt may start under the learned policy it
+    asks (``takeover``), drawn from a generator of its own, so the other draws are those of a run without one.
+    ``on_step`` gets a ``StepRecord`` per control step (frames present when the env renders), so a recorder can
+    stream video without holding the episode in memory.
     """
     cfg = config or EpisodeConfig()
     vocab = vocab or vocabulary.load()
     planner = planner or ExpertPlanner(vocab=vocab)
     all_texts = vocab.all_texts
     rng = np.random.default_rng([int(seed), 7919, len(scenario)])
+    takeover_rng = np.random.default_rng([int(seed), 104729, len(scenario)])
     env.reset(scenario, seed)
 
     labels: list[str] = []
@@ -140,6 +146,41 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                                 attempt.fault if attempt.fault else NO_FAULT, attempt.arm, attempt.explicit))
         attempt = None
 
+    def execute(state: np.ndarray, truth: PrivilegedTruth, action: np.ndarray, frame_fault: str,
+                images: dict[str, np.ndarray] | None = None) -> bool:
+        """Record and apply one action; whether the attempt ended with it (an anomaly or completion)."""
+        nonlocal frame, push_frame
+        assert attempt is not None
+        if env.push_started_at is not None and push_frame is None:
+            push_frame = frame
+        new_fallen = set(task.fallen_objects(truth)) - attempt.fallen_before
+        if new_fallen and attempt.anomaly_at is None:
+            attempt.anomaly_at = frame + PUSH_SETTLE
+            if not attempt.fault:
+                pushed = push_frame is not None and push_frame >= attempt.start
+                attempt.fault = "push" if pushed else "knocked_over"
+        if attempt.fault in ("push", "knocked_over"):
+            frame_fault = attempt.fault
+        if images is None:
+            images = env.render() if env.config.render else {}
+        record = StepRecord(frame, frame / env.spec.control_hz, images, state, action.astype(np.float32),
+                            attempt.subtask, attempt.index, frame_fault, truth)
+        if on_step is not None:
+            on_step(record)
+        env.step(action)
+        labels.append(attempt.subtask)
+        fault_labels.append(frame_fault)
+        states.append(state)
+        actions.append(action.astype(np.float32))
+        frame += 1
+        if attempt.anomaly_at is not None and frame >= attempt.anomaly_at:
+            close("anomaly")
+            return True
+        if task.subtask_progress(attempt.subtask, env.truth(), env.state(), vocab) >= COMPLETE:
+            close("completed")
+            return True
+        return False
+
     while frame < cfg.max_steps:
         truth = env.truth()
         subtask = task.next_subtask(truth, "", vocab, arm_explicit=cfg.arm_explicit)
@@ -147,10 +188,14 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             break
         base = vocab.base_of(subtask).text
         fault = NO_FAULT
+        driven = 0  # frames the policy drives before the expert takes over
         if base not in attempted:
             held = not vocab.base_of(subtask).recovery
             fault = draw_fault(faults, rng, grasp_possible=held)
             attempted.add(base)
+            if driver is not None and not fault and takeover_rng.uniform() < driver.config.rate:
+                lo, hi = driver.config.frames
+                driven = int(takeover_rng.integers(lo, hi + 1))
         base_sub = vocab.base_of(subtask)
         arm = task.subtask_arm(vocab.get(subtask), truth, env.state())
         attempt = _Attempt(subtask, all_texts.index(subtask), frame, fault, arm,
@@ -159,8 +204,20 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             lo, hi = faults.hesitation_frames if faults else (10, 30)
             attempt.hesitation_at = frame + int(rng.integers(5, 60))
             attempt.hesitation_left = int(rng.integers(lo, hi + 1))
-        fallen_before = set(task.fallen_objects(truth))
+        attempt.fallen_before = set(task.fallen_objects(truth))
         ended = False
+        if driven:
+            attempt.fault = POLICY_FAULT
+            until = min(frame + driven, cfg.max_steps)
+            while not ended and frame < until:
+                assert driver is not None
+                images = env.render()
+                chunk = driver.chunk(images, env.state(), subtask, seed=int(takeover_rng.integers(1, 2**63)))
+                for k, action in enumerate(chunk[:min(driver.config.executed, until - frame)]):
+                    ended = execute(env.state(), env.truth(), action.astype(np.float64), POLICY_FAULT,
+                                    images if k == 0 else None)
+                    if ended:
+                        break
         while not ended and frame < cfg.max_steps:
             obs_state = env.state()
             truth = env.truth()
@@ -198,36 +255,11 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                     if attempt.anomaly_at is None and plan.phases[max(i - 1, 0)] in ("lift", "carry") \
                             and state[7 * arm_k + 6] < 0.04:
                         attempt.anomaly_at = frame + MISS_SETTLE
-                if env.push_started_at is not None and push_frame is None:
-                    push_frame = frame
-                new_fallen = set(task.fallen_objects(truth)) - fallen_before
-                if new_fallen and attempt.anomaly_at is None:
-                    attempt.anomaly_at = frame + PUSH_SETTLE
-                    if not attempt.fault:
-                        pushed = push_frame is not None and push_frame >= attempt.start
-                        attempt.fault = "push" if pushed else "knocked_over"
-                if attempt.fault in ("push", "knocked_over"):
-                    frame_fault = attempt.fault
-                record = StepRecord(frame, frame / env.spec.control_hz, env.render() if env.config.render else {},
-                                    state, action.astype(np.float32), subtask, attempt.index, frame_fault, truth)
-                if on_step is not None:
-                    on_step(record)
-                env.step(action)
+                ended = execute(state, truth, action, frame_fault)
                 prev_action = action
-                labels.append(subtask)
-                fault_labels.append(frame_fault)
-                states.append(state)
-                actions.append(action.astype(np.float32))
-                frame += 1
-                if attempt.anomaly_at is not None and frame >= attempt.anomaly_at:
-                    close("anomaly")
-                    ended = True
+                if ended:
                     break
                 truth = env.truth()
-                if task.subtask_progress(subtask, truth, env.state(), vocab) >= COMPLETE:
-                    close("completed")
-                    ended = True
-                    break
         if not ended:
             close("timeout")
     if attempt is not None:

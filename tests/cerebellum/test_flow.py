@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 from pathlib import Path
@@ -142,3 +143,40 @@ def test_an_exported_checkpoint_predicts_the_same_within_half_precision(checkpoi
     np.testing.assert_allclose(a.predict(tiles, obs.state[None], [G], noise),
                                b.predict(tiles, obs.state[None], [G], noise), atol=2e-2)
     assert (out / "model.safetensors").stat().st_size < (checkpoint / "model.safetensors").stat().st_size
+
+
+def test_a_served_policy_drives_the_first_frames_then_the_expert_takes_over(checkpoint: Path, tmp_path: Path) -> None:
+    """``twin collect --takeover``: the policy, asked over gRPC, drives the first attempt's first frames (labelled
+    ``policy``); the expert continues the same attempt; no training sample starts on them or reaches into them."""
+    from trisystem import cli
+
+    out = tmp_path / "ds"
+    with serve_in_thread("cerebellum", "flow", {"checkpoint": str(checkpoint)}) as srv:
+        assert cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "1", "--max-steps", "40",
+                         "--out", str(out), "--no-progress", "--takeover", srv.address, "--takeover-rate", "1",
+                         "--takeover-frames", "12", "12"]) == 0
+        assert len(srv.server.servicer.batch_sizes) == 2  # 12 frames at 10 actions per chunk
+    ep = next(iter(LeRobotDataset(out)))
+    fault = np.asarray(ep.fault, dtype=str)
+    assert (fault[:12] == "policy").all() and (fault[12:] != "policy").all()
+    assert ep.meta["segments/fault"][0] == "policy" and ep.meta["segments/end"][0] > 12  # the expert took over
+    config = FlowConfig(horizon=10, train=FlowTrainConfig(source="gt"))
+    kept = frame_prompts(ep, config) != ""
+    assert not kept[:12].any() and kept[12:].any()
+    # driven frames later on: the 9 frames before them would have chunks of 10 reaching into them
+    later = np.full(ep.length, "", dtype=object)
+    later[30:35] = "policy"
+    columns = {**ep.columns, "fault_gt": later, "anomaly_gt": np.zeros(ep.length, dtype=bool)}
+    kept = frame_prompts(dataclasses.replace(ep, columns=columns), config) != ""
+    assert kept[:21].all() and not kept[21:35].any() and kept[35:].all()
+
+
+def test_a_takeover_server_that_is_down_is_named(tmp_path: Path) -> None:
+    from trisystem import cli
+    from trisystem.launcher import free_ports
+
+    address = f"127.0.0.1:{free_ports(1)[0]}"
+    with pytest.raises(RuntimeError, match=f"takeover Cerebellum at {address}"):
+        cli.main(["twin", "collect", "--scenario", "ordered", "--episodes", "1", "--max-steps", "20",
+                  "--out", str(tmp_path / "ds"), "--no-progress", "--takeover", address, "--takeover-rate", "1",
+                  "--takeover-frames", "5", "5"])

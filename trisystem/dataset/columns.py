@@ -32,6 +32,9 @@ NO_SUBTASK_INDEX = -1
 # Fault kinds (``fault_gt``) that are accidents: the Critic's ``<aci>`` must catch them. The others (hesitation,
 # jitter) are noise the policy should ride through.
 ACCIDENT_FAULTS = ("missed_grasp", "drop", "push", "knocked_over")
+# The frames a learned policy drove before the expert took over (``robot_agent.twin.takeover``): not the expert's
+# skill, so no trainer imitates them.
+POLICY_FAULT = "policy"
 
 ARROW_TYPES: dict[str, pa.DataType] = {
     "float32": pa.float32(),

@@ -3,7 +3,8 @@
 A sample is a frame t of an episode: its tiled views, its state, its prompt and the demonstrated chunk
 actions[t : t + H] (held at the last action past the episode's end, where the robot stays). Frames are left out
 where the demonstration is not one to imitate: attempts flagged as accidents (``anomaly_gt``) and frames of an
-injected fault (a missed grasp, a drop, a hesitation, jitter); with ``left_arm_bowls`` off, also the bowl attempts
+injected fault (a missed grasp, a drop, a hesitation, jitter) or of a learned policy before the expert took over
+(whose chunks would reach into them too); with ``left_arm_bowls`` off, also the bowl attempts
 the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the frame's subtask label
 (``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as recorded for that
 attempt, or the global instruction (the Single baseline).
@@ -20,9 +21,11 @@ import numpy as np
 from services.cerebellum.flow.config import FlowConfig
 from services.common.learned.tiles import cached_tiles
 from trisystem import vocabulary
+from trisystem.dataset.columns import POLICY_FAULT
 from trisystem.dataset.reader import DatasetUnion, Episode
 
-FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter"})  # injected: their actions are not the skill
+# injected faults and a learned policy's frames: their actions are not the skill
+FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter", POLICY_FAULT})
 
 
 @dataclass
@@ -59,10 +62,14 @@ def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
     vocab = vocabulary.load()
     labels = ep.subtask(tc.source)
     arm, explicit = _attempt_of(ep)
+    # a frame whose chunk would reach into frames a policy drove is left out too: its targets are not the expert's
+    driven = np.concatenate([[0], np.cumsum([str(f) == POLICY_FAULT for f in ep.fault])])
     out = np.full(ep.length, "", dtype=object)
     for t in range(ep.length):
         label = str(labels[t])
         if not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY:
+            continue
+        if driven[min(t + config.horizon, ep.length)] > driven[t]:
             continue
         base = vocab.base_of(label)
         if not tc.left_arm_bowls and base.object.endswith("bowl") and arm[t] == "left":
