@@ -6,7 +6,8 @@ holds, the gripper has let go, the arm has withdrawn), or in an anomaly: a cup k
 dropped object or a missed grasp (the last two injected by ``FaultConfig``). Like the orchestrator on an event, the
 runner then discards the rest of the chunk and asks for the next subtask. Per-frame ground truth: the subtask text
 and its index in ``vocab.all_texts``, whether the frame belongs to a segment that ended in an anomaly, and the fault
-kind active at that frame.
+kind active at that frame. With a ``PolicyDriver`` (``takeover``), a learned policy may drive an attempt's first
+frames (fault kind ``policy``) before the expert continues it.
 """
 
 from __future__ import annotations
