@@ -148,8 +148,9 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         attempt = None
 
     def execute(state: np.ndarray, truth: PrivilegedTruth, action: np.ndarray, frame_fault: str,
-                images: dict[str, np.ndarray] | None = None) -> bool:
-        """Record and apply one action; whether the attempt ended with it (an anomaly or completion)."""
+                images: dict[str, np.ndarray] | None = None) -> PrivilegedTruth | None:
+        """Record and apply one action; the truth after it, or None when the attempt ended with it (an anomaly or
+        completion)."""
         nonlocal frame, push_frame
         assert attempt is not None
         if env.push_started_at is not None and push_frame is None:
@@ -176,11 +177,12 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         frame += 1
         if attempt.anomaly_at is not None and frame >= attempt.anomaly_at:
             close("anomaly")
-            return True
-        if task.subtask_progress(attempt.subtask, env.truth(), env.state(), vocab) >= COMPLETE:
+            return None
+        after = env.truth()
+        if task.subtask_progress(attempt.subtask, after, env.state(), vocab) >= COMPLETE:
             close("completed")
-            return True
-        return False
+            return None
+        return after
 
     while frame < cfg.max_steps:
         truth = env.truth()
@@ -210,15 +212,17 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         if driven:
             attempt.fault = POLICY_FAULT
             until = min(frame + driven, cfg.max_steps)
-            while not ended and frame < until:
+            now: PrivilegedTruth | None = truth
+            while now is not None and frame < until:
                 assert driver is not None
                 images = env.render()
                 chunk = driver.chunk(images, env.state(), subtask, seed=int(takeover_rng.integers(1, 2**63)))
                 for k, action in enumerate(chunk[:min(driver.config.executed, until - frame)]):
-                    ended = execute(env.state(), env.truth(), action.astype(np.float64), POLICY_FAULT,
-                                    images if k == 0 else None)
-                    if ended:
+                    now = execute(env.state(), now, action.astype(np.float64), POLICY_FAULT,
+                                  images if k == 0 else None)
+                    if now is None:
                         break
+            ended = now is None
         while not ended and frame < cfg.max_steps:
             obs_state = env.state()
             truth = env.truth()
@@ -256,11 +260,12 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                     if attempt.anomaly_at is None and plan.phases[max(i - 1, 0)] in ("lift", "carry") \
                             and state[7 * arm_k + 6] < 0.04:
                         attempt.anomaly_at = frame + MISS_SETTLE
-                ended = execute(state, truth, action, frame_fault)
+                after = execute(state, truth, action, frame_fault)
                 prev_action = action
-                if ended:
+                if after is None:
+                    ended = True
                     break
-                truth = env.truth()
+                truth = after
         if not ended:
             close("timeout")
     if attempt is not None:

@@ -63,7 +63,7 @@ def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
     labels = ep.subtask(tc.source)
     arm, explicit = _attempt_of(ep)
     # a frame whose chunk would reach into frames a policy drove is left out too: its targets are not the expert's
-    driven = np.concatenate([[0], np.cumsum([str(f) == POLICY_FAULT for f in ep.fault])])
+    driven = np.concatenate([[0], np.cumsum(np.asarray(ep.fault, dtype=str) == POLICY_FAULT)])
     out = np.full(ep.length, "", dtype=object)
     for t in range(ep.length):
         label = str(labels[t])
