@@ -30,7 +30,8 @@ def _train(args: argparse.Namespace) -> int:
         top["views"] = dataclasses.replace(cfg.views, view_size=args.view_size)
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                                     ("frame_stride", args.frame_stride), ("source", args.source),
-                                    ("phrasing", args.phrasing)) if v is not None}
+                                    ("phrasing", args.phrasing), ("shift", args.shift), ("ema", args.ema))
+                  if v is not None}
     if args.no_left_arm_bowls:
         train_over["left_arm_bowls"] = False
     cfg = dataclasses.replace(cfg, **top, train=dataclasses.replace(cfg.train, **train_over))
@@ -90,6 +91,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--frame-stride", type=int)
+    t.add_argument("--shift", type=int, help="random translation of each view by up to this many pixels")
+    t.add_argument("--ema", type=float, help="decay of the weights' moving average that is saved (0: none)")
     t.add_argument("--val-fraction", type=float, default=0.1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
@@ -105,6 +108,12 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                    help="flow backend option, e.g. noise_scale=0")
     add_episode_arguments(e)
     e.set_defaults(func=_eval)
+
+    from trisystem.evaluation import probe
+
+    pr = sub.add_parser("probe", help="a backend on the twin in one process, the twin's truth naming the subtask")
+    probe.add_arguments(pr)
+    pr.set_defaults(func=probe.command)
 
     x = sub.add_parser("export", help="copy a trained checkpoint for shipping (half-precision weights, no state)")
     from services.common.learned.export import add_arguments

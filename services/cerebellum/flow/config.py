@@ -28,12 +28,15 @@ class FlowTrainConfig(OptimConfig):
     phrasing: str = "plain"
     left_arm_bowls: bool = True  # False: leave out the bowl attempts the left arm served (Table 2)
     augment: bool = True
+    shift: int = 0  # random translation of each view by up to this many pixels (0: none), on top of ``augment``
 
     def __post_init__(self) -> None:
         if self.phrasing not in PHRASINGS:
             raise ValueError(f"phrasing must be one of {PHRASINGS}, got {self.phrasing!r}")
         if self.source not in ("auto", "gt"):
             raise ValueError(f"source must be 'auto' or 'gt', got {self.source!r}")
+        if self.shift < 0:
+            raise ValueError(f"shift must be >= 0, got {self.shift}")
         if self.frame_stride < 1:
             raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride}")
 

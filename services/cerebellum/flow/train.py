@@ -15,7 +15,7 @@ from services.cerebellum.flow.config import FlowConfig
 from services.cerebellum.flow.data import Samples, build_samples
 from services.cerebellum.flow.model import FlowPolicy
 from services.cerebellum.flow.processor import Normalizer, TextTable
-from services.common.learned.tiles import augment
+from services.common.learned.tiles import augment, random_shift
 from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
 from trisystem.dataset.reader import open_dataset
 
@@ -84,7 +84,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     def batch_loss(rows: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         tiles = np.asarray(tr.tiles[rows])
         if cfg.train.augment:
-            tiles = augment(tiles, rng)
+            tiles = augment(random_shift(tiles, cfg.views.view_size, cfg.train.shift, rng), rng)
         cond = net.condition(torch.from_numpy(tiles), states[rows], prompts[rows])
         return net.loss(cond, targets[rows])
 

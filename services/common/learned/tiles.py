@@ -77,6 +77,24 @@ def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: Vi
     return np.load(path, mmap_mode="r")
 
 
+def random_shift(tiles: np.ndarray, view_size: int, max_px: int, rng: np.random.Generator) -> np.ndarray:
+    """Each view of each tile (N, V, n*V, 3) moved by up to ``max_px`` pixels each way, its edges replicated: a
+    policy that must place an object within centimetres should key on where things are relative to each other, not
+    on the exact pixel a demonstration saw them at."""
+    if max_px <= 0:
+        return tiles
+    n, v, width, c = tiles.shape
+    k = width // view_size
+    views = tiles.reshape(n, v, k, view_size, c)
+    padded = np.pad(views, ((0, 0), (max_px, max_px), (0, 0), (max_px, max_px), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, n, k))
+    out = np.empty_like(views)
+    for i in range(n):
+        for j in range(k):
+            out[i, :, j] = padded[i, dy[i, j]:dy[i, j] + v, j, dx[i, j]:dx[i, j] + view_size]
+    return out.reshape(tiles.shape)
+
+
 def augment(tiles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Per-image brightness/contrast jitter (±10 %): rendering and lighting vary, geometry does not."""
     x = tiles.astype(np.float32)

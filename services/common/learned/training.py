@@ -1,5 +1,6 @@
 """The training loop every learned model uses: AdamW with warm-up and a cosine or linear schedule, gradient
-clipping, validation after each epoch, a checkpoint and ``metrics.json`` after each epoch, and resume.
+clipping, an optional exponential moving average of the weights, validation after each epoch, a checkpoint and
+``metrics.json`` after each epoch, and resume.
 
 A model hands the loop its parameters, the sample rows of one epoch, a batch loss and a validation; the loop owns
 the optimizer, the schedule, the shuffling, the progress bar and ``train_state.pt`` (optimizer, scheduler, epoch,
@@ -8,11 +9,12 @@ history, RNG), from which a resumed run continues where the last finished epoch 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +41,9 @@ class OptimConfig:
     schedule: str = "cosine"  # "cosine" or "linear" (decay to 0 over all steps)
     freeze_vision: bool = False
     grad_clip: float = 1.0
+    # the decay of an exponential moving average of the weights (0: none); with it, validation and every saved
+    # checkpoint use the average, which carries less of the last updates' noise than the weights themselves
+    ema: float = 0.0
 
 
 @dataclass(kw_only=True)
@@ -104,6 +109,51 @@ def will_resume(out: Path, resume: bool) -> bool:
     return resume and (out / STATE_FILE).exists()
 
 
+class EMA:
+    """An exponential moving average of ``params``: after update n the average moves towards the weights by
+    1 - min(decay, (1 + n) / (10 + n)), so that the first updates are not drowned by the random initialization."""
+
+    def __init__(self, params: list[torch.nn.Parameter], decay: float) -> None:
+        self.params = params
+        self.decay = decay
+        self.updates = 0
+        self.shadow = [p.detach().clone() for p in params]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for s, p in zip(self.shadow, self.params, strict=True):
+            s.lerp_(p.detach(), 1.0 - d)
+
+    @contextlib.contextmanager
+    def swapped_in(self) -> Iterator[None]:
+        """The averaged weights in the parameters for the block's length, the trained ones back after it."""
+        with torch.no_grad():
+            trained = [p.detach().clone() for p in self.params]
+            for p, s in zip(self.params, self.shadow, strict=True):
+                p.copy_(s)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for p, t in zip(self.params, trained, strict=True):
+                    p.copy_(t)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The average and the trained weights: the checkpoint holds the average, so a resumed run takes the
+        weights it trains on from here."""
+        return {"updates": self.updates, "shadow": self.shadow, "trained": [p.detach().clone() for p in self.params]}
+
+    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+        if state is None:
+            raise ValueError("the run being resumed kept no weight average; resume it with ema = 0")
+        self.updates = state["updates"]
+        with torch.no_grad():
+            for s, p, v, t in zip(self.shadow, self.params, state["shadow"], state["trained"], strict=True):
+                s.copy_(v)
+                p.copy_(t)
+
 
 @dataclass
 class Loop:
@@ -128,7 +178,10 @@ class Loop:
         """Train every epoch not done yet; returns the final ``metrics.json`` document ({} if none was written)."""
         cfg = self.optim
         self.out.mkdir(parents=True, exist_ok=True)
+        if not 0.0 <= cfg.ema < 1.0:
+            raise ValueError(f"ema must be in [0, 1), got {cfg.ema}")
         opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        ema = EMA(self.params, cfg.ema) if cfg.ema > 0 else None
         steps_per_epoch = math.ceil(len(self.epoch_rows) / cfg.batch_size)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(cfg, steps_per_epoch * cfg.epochs))
         history: list[dict[str, Any]] = []
@@ -143,6 +196,8 @@ class Loop:
             history = st["history"]
             rng.bit_generator.state = st["rng"]
             torch.set_rng_state(st["torch_rng"])
+            if ema is not None:
+                ema.load_state_dict(st.get("ema"))
         for epoch in range(start_epoch, cfg.epochs):
             self.module.train()
             order = rng.permutation(self.epoch_rows)
@@ -159,20 +214,23 @@ class Loop:
                     torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
                 opt.step()
                 sched.step()
+                if ema is not None:
+                    ema.update()
                 losses.append(loss.item())
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
                                       "lr": float(sched.get_last_lr()[0]), "seconds": time.monotonic() - t0}
-            if self.validate is not None:
-                self.module.eval()
-                record["val"] = self.validate()
-            history.append(record)
-            if self.progress:
-                tqdm.write(json.dumps(json_safe(record)))
-            self.save(epoch + 1)
+            with ema.swapped_in() if ema is not None else contextlib.nullcontext():
+                if self.validate is not None:
+                    self.module.eval()
+                    record["val"] = self.validate()
+                history.append(record)
+                if self.progress:
+                    tqdm.write(json.dumps(json_safe(record)))
+                self.save(epoch + 1)
             torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1,
-                        "history": history, "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
-                       state_path)
+                        "history": history, "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                        "ema": ema.state_dict() if ema is not None else None}, state_path)
             (self.out / METRICS_FILE).write_text(json.dumps(json_safe(self.metrics(history)), indent=2) + "\n")
         path = self.out / METRICS_FILE
         return json.loads(path.read_text()) if path.exists() else {}
