@@ -24,8 +24,8 @@ def _train(args: argparse.Namespace) -> int:
     from trisystem.dataset.reader import open_dataset
 
     cfg = get_config(args.recipe)
-    top = {k: v for k, v in (("horizon", args.horizon), ("steps", args.steps), ("predict", args.predict))
-           if v is not None}
+    top = {k: v for k, v in (("horizon", args.horizon), ("steps", args.steps), ("predict", args.predict),
+                             ("keypoints", args.keypoints)) if v is not None}
     if args.view_size:
         top["views"] = dataclasses.replace(cfg.views, view_size=args.view_size)
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
@@ -84,6 +84,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--no-left-arm-bowls", action="store_true", help="leave out bowl attempts of the left arm")
     t.add_argument("--view-size", type=int, default=0)
     t.add_argument("--horizon", type=int)
+    t.add_argument("--keypoints", type=int, help="spatial-softmax keypoints per view")
     t.add_argument("--steps", type=int, help="Euler steps K at inference")
     t.add_argument("--predict", choices=("velocity", "chunk"),
                    help="the network's output: the velocity (pi0's) or the clean chunk (default)")
