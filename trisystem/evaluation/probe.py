@@ -23,10 +23,14 @@ import numpy as np
 
 from trisystem.intervals import wilson
 
-GOALS = {"pick and place the large bowl": "large bowl", "pick and place the small bowl": "small bowl",
-         "pick and place the cup": "cup"}
 NEAR = 0.08  # m: objects reported beside a grasp or release
-GRIPPERS = {"left": 6, "right": 13}
+
+
+def goal_names() -> dict[str, str]:
+    """Each goal subtask of the task's vocabulary by the name the probe reports it under ("large bowl", ...)."""
+    from trisystem import vocabulary
+
+    return {s.text: s.object.replace("_", " ") for s in vocabulary.load().subtasks if not s.recovery}
 
 
 @dataclass(frozen=True)
@@ -64,23 +68,25 @@ def _positions(truth: Any) -> dict[str, np.ndarray]:
 
 def probe_episode(env: Any, act: Any, seed: int, cfg: ProbeConfig) -> EpisodeProbe:
     """Run one episode: ``act(observation, subtask, horizon, seed)`` returns an (H, 14) chunk."""
-    from robot_agent.twin import task
+    from robot_agent.twin.scene import ARMS
+    from services.cerebellum.flow.processor import GRIPPERS
 
+    goals = goal_names()
     out = EpisodeProbe(seed)
-    obs = env.reset(cfg.scenario, seed)
+    env.reset(cfg.scenario, seed)
     chunk: np.ndarray | None = None
     i, prev_sub, prev_act, fallen = 0, "", None, set()
     for tick in range(cfg.ticks):
         truth = env.truth()
-        now_fallen = set(task.fallen_objects(truth))
+        now_fallen = set(truth.fallen_objects)
         out.cups_fallen += len({c for c in now_fallen - fallen if c.startswith("cup")})
         fallen = now_fallen
         for text in truth.completed_subtasks:
-            out.goals.setdefault(GOALS.get(text, text), tick)
+            out.goals.setdefault(goals.get(text, text), tick)
         if truth.task_success:
             out.success, out.ticks = True, tick
             return out
-        sub = task.next_subtask(truth)
+        sub = truth.subtask_in_progress  # the oracle Brain's answer, already in the annotated truth
         if sub != prev_sub:
             out.switches.append((tick, sub))
             prev_sub, chunk = sub, None
@@ -89,7 +95,7 @@ def probe_episode(env: Any, act: Any, seed: int, cfg: ProbeConfig) -> EpisodePro
             chunk, i = act(obs, sub, cfg.horizon, tick), 0
         a = chunk[i]
         if prev_act is not None:
-            for arm, g in GRIPPERS.items():
+            for arm, g in zip(ARMS, GRIPPERS, strict=True):
                 if (prev_act[g] < 0.5) != (a[g] < 0.5):
                     site = env.grasp_sites()[arm]
                     near = {n: np.round(p - site, 3).tolist() for n, p in _positions(truth).items()
@@ -131,7 +137,7 @@ def summarize(episodes: list[EpisodeProbe]) -> dict[str, Any]:
     """Successes and each goal reached, with Wilson 95 % intervals, and the episodes in which a cup fell."""
     n = len(episodes)
     k = sum(e.success for e in episodes)
-    goals = {g: sum(g in e.goals for e in episodes) for g in GOALS.values()}
+    goals = {g: sum(g in e.goals for e in episodes) for g in goal_names().values()}
     return {"episodes": n, "success": k, "success_ci95": wilson(k, n),
             "goals": {g: {"reached": v, "ci95": wilson(v, n)} for g, v in goals.items()},
             "episodes_with_a_cup_fallen": sum(e.cups_fallen > 0 for e in episodes)}

@@ -78,9 +78,8 @@ def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: Vi
 
 
 def random_shift(tiles: np.ndarray, view_size: int, max_px: int, rng: np.random.Generator) -> np.ndarray:
-    """Each view of each tile (N, V, n*V, 3) moved by up to ``max_px`` pixels each way, its edges replicated: a
-    policy that must place an object within centimetres should key on where things are relative to each other, not
-    on the exact pixel a demonstration saw them at."""
+    """Each view of each tile (N, V, n*V, 3) moved by up to ``max_px`` pixels each way, its edges replicated, each
+    sample and view by its own draw: the demonstrations' few hundred layouts seen at more image positions."""
     if max_px <= 0:
         return tiles
     n, v, width, c = tiles.shape

@@ -42,7 +42,7 @@ class OptimConfig:
     freeze_vision: bool = False
     grad_clip: float = 1.0
     # the decay of an exponential moving average of the weights (0: none); with it, validation and every saved
-    # checkpoint use the average, which carries less of the last updates' noise than the weights themselves
+    # checkpoint use the average instead of the last update's weights
     ema: float = 0.0
 
 
