@@ -199,7 +199,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     """
     from tqdm import tqdm
 
-    from robot_agent.twin.env import TablewareEnv, TwinConfig
+    from robot_agent.twin.env import ENVIRONMENT_NAMES, TablewareEnv, TwinConfig, environment_state
     from robot_agent.twin.episode import FaultConfig, run_expert_episode
     from robot_agent.twin.takeover import PolicyDriver
     from trisystem.dataset.columns import DatasetConfig
@@ -223,7 +223,8 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     episode_config = _episode_config(max_steps)
     driver = PolicyDriver(takeover) if takeover is not None else None
     config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
-                           image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names))
+                           image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names),
+                           environment_names=ENVIRONMENT_NAMES)
     t0 = time.perf_counter()
     success = written_episodes = written_frames = 0
     try:
@@ -236,7 +237,8 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
 
                         def on_step(step, _w=writer) -> None:
                             _w.add_frame(step.state, step.action, step.images, timestamp=step.timestamp,
-                                         subtask=step.subtask, fault=step.fault)
+                                         subtask=step.subtask, fault=step.fault,
+                                         environment=environment_state(step.truth))
 
                         result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
                                                     config=episode_config, driver=driver)

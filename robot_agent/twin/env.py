@@ -24,6 +24,19 @@ from robot_agent.twin.tableware import OBJECTS, height  # noqa: E402
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 
 SETTLE_S = 0.3
+# What a recording keeps of the world (``DatasetConfig.environment_names``): each object's position and how upright
+# it stands (the z component of its up axis: 1 upright, 0 on its side). Training targets only, never a policy input.
+ENVIRONMENT_NAMES = tuple(f"{n}.{k}" for n in OBJECTS for k in ("x", "y", "z", "up"))
+
+
+def environment_state(truth: PrivilegedTruth) -> np.ndarray:
+    """The ``ENVIRONMENT_NAMES`` values of ``truth``, float32."""
+    values: list[float] = []
+    for name in OBJECTS:
+        pose = truth.pose(name)
+        _, qx, qy, _ = pose.quaternion
+        values += [*pose.position, 1.0 - 2.0 * (qx * qx + qy * qy)]
+    return np.asarray(values, dtype=np.float32)
 
 
 @dataclass

@@ -272,3 +272,33 @@ def test_written_back_columns_are_dropped_before_an_append(tmp_path):
     assert LeRobotDataset(root).num_episodes == 2
     with pytest.raises(ValueError, match="recorded"):
         drop_columns(root, ["subtask_gt"])
+
+
+def test_environment_state_round_trips_and_appends_only_alike(tmp_path):
+    names = ("cup_a.x", "cup_a.y", "cup_a.z", "cup_a.up")
+    config = DatasetConfig(environment_names=names)
+    root = tmp_path / "ds"
+    imgs = {c: _frame(0, k) for k, c in enumerate(CAMS)}
+    env = np.arange(12, dtype=np.float32).reshape(3, 4)
+    with DatasetWriter(root, config) as w:
+        w.begin_episode()
+        with pytest.raises(ValueError, match=r"environment must have shape \(4,\)"):
+            w.add_frame(np.zeros(14), np.zeros(14), imgs)
+        for i in range(3):
+            w.add_frame(np.zeros(14), np.zeros(14), imgs, environment=env[i])
+        w.end_episode()
+    ds = LeRobotDataset(root)
+    assert ds.info["features"]["observation.environment_state"]["names"] == list(names)
+    assert np.array_equal(ds.episode(0).columns["observation.environment_state"], env)
+    assert ds.stats["observation.environment_state"]["mean"] == [4.0, 5.0, 6.0, 7.0]
+    with DatasetWriter(root, append=True) as w:  # the config is read back from the dataset, names included
+        w.begin_episode()
+        w.add_frame(np.zeros(14), np.zeros(14), imgs, environment=env[0])
+        w.end_episode()
+    assert LeRobotDataset(root).num_episodes == 2
+    with pytest.raises(ValueError, match="environment state"):
+        DatasetWriter(root, DatasetConfig(), append=True)
+    with DatasetWriter(tmp_path / "plain") as w:
+        w.begin_episode()
+        with pytest.raises(ValueError, match="names no environment_names"):
+            w.add_frame(np.zeros(14), np.zeros(14), imgs, environment=env[0])

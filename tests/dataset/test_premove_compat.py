@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robot_agent.twin.env import ENVIRONMENT_NAMES
 from tests.critic.conftest import ACCIDENT_AT, ACCIDENT_END, PLAN, synthetic_frames
 from trisystem import cli, vocabulary
+from trisystem.dataset.columns import ENVIRONMENT_KEY
 from trisystem.dataset.reader import LeRobotDataset
 from trisystem.video import Mp4Writer, pick_video_codec
 
@@ -79,8 +81,11 @@ def test_the_twin_records_the_premove_layout(tmp_path: Path) -> None:
     for key in ("codebase_version", "data_path", "video_path", "chunks_size", "fps", "robot_type"):
         assert new[key] == old[key], key
     written_back = {"subtask_auto", "subtask_index_auto"}
-    assert set(new["features"]) == set(old["features"]) - written_back
+    assert set(new["features"]) == set(old["features"]) - written_back | {ENVIRONMENT_KEY}  # new: object poses
+    assert new["features"][ENVIRONMENT_KEY]["names"] == list(ENVIRONMENT_NAMES)
     for name, feature in new["features"].items():
+        if name == ENVIRONMENT_KEY:
+            continue
         assert feature["dtype"] == old["features"][name]["dtype"], name
     old_ep, new_ep = LeRobotDataset(FIXTURE).episodes[0], LeRobotDataset(out).episodes[0]
     lerobot_columns = {k for k in old_ep if not k.startswith("stats/") and k not in ("scenario", "seed", "success")}

@@ -23,10 +23,13 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 IMAGE_KEY_PREFIX = "observation.images."
+# LeRobot's key for a simulator's state of the world (object poses): training targets only, never a policy input.
+ENVIRONMENT_KEY = "observation.environment_state"
 
 GT_SOURCE = "gt"
 # Columns every frame carries; the write-back API refuses to touch them.
-LEROBOT_COLUMNS = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
+LEROBOT_COLUMNS = ("observation.state", ENVIRONMENT_KEY, "action", "timestamp", "frame_index", "episode_index", "index",
+                   "task_index")
 GT_COLUMNS = ("subtask_gt", "subtask_index_gt", "anomaly_gt", "fault_gt")
 NO_SUBTASK_INDEX = -1
 # Fault kinds (``fault_gt``) that are accidents: the Critic's ``<aci>`` must catch them. The others (hesitation,
@@ -76,6 +79,7 @@ class DatasetConfig:
     cameras: tuple[str, ...] = ("cam_high", "cam_left_wrist", "cam_right_wrist")
     image_size: int = 224
     joint_names: tuple[str, ...] = tuple(f"joint_{i}" for i in range(14))
+    environment_names: tuple[str, ...] = ()  # the ``ENVIRONMENT_KEY`` column's entries; none: no such column
     robot_type: str = "aloha_twin"
     codec: str = field(default_factory=pick_video_codec)
     crf: int = 18  # near-visually-lossless for libx264; ignored by mpeg4 (uses qscale)
@@ -101,10 +105,12 @@ def chunk_file(n: int, chunks_size: int) -> tuple[int, int]:
 
 
 
-def frame_schema(joint_count: int) -> pa.Schema:
+def frame_schema(joint_count: int, environment_count: int = 0) -> pa.Schema:
     vec = pa.list_(pa.float32(), joint_count)
+    environment = [(ENVIRONMENT_KEY, pa.list_(pa.float32(), environment_count))] if environment_count else []
     return pa.schema([
         ("observation.state", vec),
+        *environment,
         ("action", vec),
         ("timestamp", pa.float32()),
         ("frame_index", pa.int64()),
@@ -125,6 +131,9 @@ def feature_spec(config: DatasetConfig) -> dict[str, dict[str, Any]]:
         "observation.state": {"dtype": "float32", "shape": [n], "names": names},
         "action": {"dtype": "float32", "shape": [n], "names": names},
     }
+    if config.environment_names:
+        feats[ENVIRONMENT_KEY] = {"dtype": "float32", "shape": [len(config.environment_names)],
+                                  "names": list(config.environment_names)}
     for cam in config.cameras:
         feats[video_key(cam)] = {
             "dtype": "video",

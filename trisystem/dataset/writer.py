@@ -25,6 +25,7 @@ from trisystem.dataset import pack, recording
 from trisystem.dataset.columns import (
     CODEBASE_VERSION,
     DATA_PATH,
+    ENVIRONMENT_KEY,
     EPISODES_PATH,
     IMAGE_KEY_PREFIX,
     INFO_PATH,
@@ -50,6 +51,7 @@ from trisystem.video import Mp4Writer
 class _EpisodeBuffer:
     task: str
     states: list[np.ndarray] = field(default_factory=list)
+    environment: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
     timestamps: list[float] = field(default_factory=list)
     subtasks: list[str] = field(default_factory=list)
@@ -65,7 +67,7 @@ class DatasetWriter:
 
         with DatasetWriter(root, config) as w:
             w.begin_episode(task=vocab.instruction)
-            for ...: w.add_frame(state, action, images, subtask=..., anomaly=..., fault=...)
+            for ...: w.add_frame(state, action, images, subtask=..., anomaly=..., fault=..., environment=...)
             w.end_episode(scenario="ordered", seed=0, success=True)
 
     ``append=True`` adds episodes to an existing dataset (new data/video/episode files; existing files untouched).
@@ -102,7 +104,7 @@ class DatasetWriter:
             self._drop_leftovers(rows, marked)
         if not existing and self.root.exists() and any(self.root.iterdir()):
             raise FileExistsError(f"{self.root} is not empty and holds no dataset ({INFO_PATH} missing)")
-        self._schema = frame_schema(len(self.config.joint_names))
+        self._schema = frame_schema(len(self.config.joint_names), len(self.config.environment_names))
         self._videos: dict[str, Mp4Writer] = {}  # the open episode's video files
 
     # --- lifecycle -------------------------------------------------------------------------------------------
@@ -115,13 +117,17 @@ class DatasetWriter:
         first_video = info["features"][video_key(cams[0])]
         existing = DatasetConfig(
             fps=info["fps"], cameras=cams, image_size=first_video["shape"][0],
-            joint_names=tuple(info["features"]["observation.state"]["names"]), robot_type=info["robot_type"],
+            joint_names=tuple(info["features"]["observation.state"]["names"]),
+            environment_names=tuple(info["features"].get(ENVIRONMENT_KEY, {}).get("names", ())),
+            robot_type=info["robot_type"],
             chunks_size=info["chunks_size"], data_files_size_in_mb=info["data_files_size_in_mb"],
             video_files_size_in_mb=info["video_files_size_in_mb"],
         )
-        if config is not None and (config.fps, config.cameras, config.image_size, config.joint_names) != (
-                existing.fps, existing.cameras, existing.image_size, existing.joint_names):
-            raise ValueError("appending needs the same fps, cameras, image size and joints as the existing dataset")
+        if config is not None and (config.fps, config.cameras, config.image_size, config.joint_names,
+                                   config.environment_names) != (
+                existing.fps, existing.cameras, existing.image_size, existing.joint_names, existing.environment_names):
+            raise ValueError("appending needs the same fps, cameras, image size, joints and environment state as the "
+                             "existing dataset")
         self.config = config or existing
         extra = sorted(set(info["features"]) - set(feature_spec(self.config)))
         if extra:
@@ -194,10 +200,12 @@ class DatasetWriter:
         return self.num_episodes
 
     def add_frame(self, state: np.ndarray, action: np.ndarray, images: Mapping[str, np.ndarray],
-                  timestamp: float | None = None, subtask: str = "", anomaly: bool = False, fault: str = "") -> None:
+                  timestamp: float | None = None, subtask: str = "", anomaly: bool = False, fault: str = "",
+                  environment: np.ndarray | None = None) -> None:
         """Record one control period: the observed state, the action applied, every camera's frame, ground truth.
 
-        ``timestamp`` defaults to ``frame_index / fps``. Frames are encoded right away.
+        ``timestamp`` defaults to ``frame_index / fps``. Frames are encoded right away. ``environment`` is the
+        simulator's state of the world, one value per ``config.environment_names``; required when they are set.
         """
         ep = self._require_episode()
         n = len(self.config.joint_names)
@@ -205,6 +213,12 @@ class DatasetWriter:
         action = np.asarray(action, dtype=np.float32)
         if state.shape != (n,) or action.shape != (n,):
             raise ValueError(f"state and action must have shape ({n},), got {state.shape} and {action.shape}")
+        m = len(self.config.environment_names)
+        if m and (environment is None or np.shape(environment) != (m,)):
+            raise ValueError(f"environment must have shape ({m},) (config.environment_names), got "
+                             f"{None if environment is None else np.shape(environment)}")
+        if not m and environment is not None:
+            raise ValueError("environment given, but the dataset's config names no environment_names")
         if set(images) != set(self.config.cameras):
             raise ValueError(f"images must hold exactly the cameras {list(self.config.cameras)}, got {sorted(images)}")
         size = self.config.image_size
@@ -219,6 +233,8 @@ class DatasetWriter:
             if frame_index % self.config.image_stats_stride == 0:
                 ep.image_stats[cam].add_image(img)
         ep.states.append(state)
+        if m:
+            ep.environment.append(np.asarray(environment, dtype=np.float32))
         ep.actions.append(action)
         ep.timestamps.append(frame_index / self.config.fps if timestamp is None else float(timestamp))
         ep.subtasks.append(subtask)
@@ -268,10 +284,11 @@ class DatasetWriter:
             "index": index,
             "task_index": np.full(length, self._tasks[ep.task], dtype=np.int64),
         }
-        n = len(self.config.joint_names)
+        if ep.environment:
+            columns[ENVIRONMENT_KEY] = np.stack(ep.environment)
         table = pa.table({
-            **{k: (pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), n) if v.ndim == 2 else pa.array(v))
-               for k, v in columns.items()},
+            **{k: (pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1]) if v.ndim == 2
+                   else pa.array(v)) for k, v in columns.items()},
             "subtask_gt": pa.array(ep.subtasks, type=pa.string()),
             "subtask_index_gt": pa.array([subtask_index(s, self._vocab) for s in ep.subtasks], type=pa.int64()),
             "anomaly_gt": pa.array(ep.anomalies, type=pa.bool_()),
