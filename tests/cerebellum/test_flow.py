@@ -4,24 +4,28 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import threading
 from pathlib import Path
 
 import grpc
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from services.cerebellum.backend import BACKENDS, ActInput
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
-from services.cerebellum.flow.data import FAULTY, frame_prompts
+from robot_agent.twin.env import ENVIRONMENT_NAMES
+from services.cerebellum.flow.data import FAULTY, build_samples, frame_prompts
 from services.cerebellum.flow.train import TrainArgs
 from services.cerebellum.server import request_seed
 from services.common.backend import load_backend
 from services.common.testing import serve_in_thread
 from trisystem import vocabulary
 from trisystem.codec import chunk_from_proto, observation_to_proto
-from trisystem.dataset.reader import LeRobotDataset
+from trisystem.dataset.columns import ENVIRONMENT_KEY, INFO_PATH
+from trisystem.dataset.reader import LeRobotDataset, open_dataset
 from trisystem.observation import ObjectPose, PrivilegedTruth, RobotObservation
 from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc, common_pb2
 from trisystem.views import CAMERAS
@@ -44,7 +48,12 @@ def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint
     assert set(val["by_prompt"]) <= set(metrics["train_samples_by_prompt"]) and val["by_prompt"]
     assert sum(p["samples"] for p in val["by_prompt"].values()) == min(metrics["val_samples"], TrainArgs.max_val)
     assert (checkpoint / "trajectories.png").stat().st_size > 1000
+    # the pose head (--pose-loss): every object of the recording's environment state, placed within the table's
+    # size (an untrained head would be near the mean, an unnormalized one metres off)
+    assert set(val["pose_error_cm_by_object"]) == {n.rsplit(".", 1)[0] for n in ENVIRONMENT_NAMES}
+    assert 0 < val["pose_error_cm"] < 60
     meta = json.loads((checkpoint / "flow.json").read_text())
+    assert meta["config"]["pose_dim"] == len(ENVIRONMENT_NAMES) and meta["config"]["train"]["pose_loss"] == 0.5
     assert meta["val_episodes"] and set(meta["normalizer"]) == {"state_mean", "state_std", "action_mean",
                                                                  "action_std"}
 
@@ -68,6 +77,20 @@ def test_samples_leave_out_faulty_frames_and_follow_the_phrasing(recorded: Path)
             if arm == "left" and "bowl" in text:
                 assert not (no_left[start:end] != "").any()
     assert kept_any
+
+
+def test_the_pose_loss_needs_recorded_poses(recorded: Path, tmp_path: Path) -> None:
+    """A recording made before the environment state was recorded: the trainer says what is missing."""
+    plain = tmp_path / "plain"
+    shutil.copytree(recorded, plain)
+    for path in LeRobotDataset(plain).data_files():
+        pq.write_table(pq.read_table(path).drop_columns([ENVIRONMENT_KEY]), path)
+    info = json.loads((plain / INFO_PATH).read_text())
+    del info["features"][ENVIRONMENT_KEY]
+    (plain / INFO_PATH).write_text(json.dumps(info))
+    config = FlowConfig(horizon=10, train=FlowTrainConfig(source="gt", pose_loss=1.0))
+    with pytest.raises(ValueError, match="no observation.environment_state column; record the data again"):
+        build_samples(open_dataset(plain), [0], config, tmp_path / "cache", progress=False)
 
 
 def test_the_policy_reads_no_privileged_truth(checkpoint: Path) -> None:

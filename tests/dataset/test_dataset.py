@@ -302,3 +302,13 @@ def test_environment_state_round_trips_and_appends_only_alike(tmp_path):
         w.begin_episode()
         with pytest.raises(ValueError, match="names no environment_names"):
             w.add_frame(np.zeros(14), np.zeros(14), imgs, environment=env[0])
+
+
+def test_the_environment_state_is_recorded_not_written_back(tmp_path):
+    root = tmp_path / "ds"
+    imgs = {c: _frame(0, k) for k, c in enumerate(CAMS)}
+    with DatasetWriter(root, DatasetConfig(environment_names=("cup_a.x",))) as w:
+        w.begin_episode()
+        w.add_frame(np.zeros(14), np.zeros(14), imgs, environment=np.zeros(1))
+        w.end_episode()
+    assert written_back(root) == []

@@ -149,7 +149,7 @@ def test_sigkill_of_a_ready_up_takes_every_child_and_up_starts_again_at_once(tmp
         pids = again.children()
         again.read_until(lambda s: "control panel" in s, 150, "control panel")
         again.proc.send_signal(signal.SIGTERM)
-        assert again.proc.wait(20) == 0
+        assert again.proc.wait(20) == 0, again.output()
         _assert_all_gone(again, list(pids.values()))
         assert "restarts: none" in again.output()
 

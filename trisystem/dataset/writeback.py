@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 from trisystem import vocabulary
 from trisystem.dataset.columns import (
     ARROW_TYPES,
+    ENVIRONMENT_KEY,
     FILL,
     GT_COLUMNS,
     GT_SOURCE,
@@ -90,7 +91,7 @@ def write_subtask_labels(root: str | Path, source: str, labels: Mapping[int, Seq
 def written_back(root: str | Path) -> list[str]:
     """The columns written back into a dataset after recording (labels of a pipeline), by name."""
     ds = LeRobotDataset(root)
-    recorded = set(feature_spec(DatasetConfig(cameras=ds.cameras)))
+    recorded = set(feature_spec(DatasetConfig(cameras=ds.cameras))) | {ENVIRONMENT_KEY}
     return sorted(n for n in ds.info["features"] if n not in recorded)
 
 

@@ -30,7 +30,8 @@ def _train(args: argparse.Namespace) -> int:
         top["views"] = dataclasses.replace(cfg.views, view_size=args.view_size)
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                                     ("frame_stride", args.frame_stride), ("source", args.source),
-                                    ("phrasing", args.phrasing), ("shift", args.shift), ("ema", args.ema))
+                                    ("phrasing", args.phrasing), ("shift", args.shift), ("ema", args.ema),
+                                    ("pose_loss", args.pose_loss))
                   if v is not None}
     if args.no_left_arm_bowls:
         train_over["left_arm_bowls"] = False
@@ -94,6 +95,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--frame-stride", type=int)
     t.add_argument("--shift", type=int, help="random translation of each view by up to this many pixels")
     t.add_argument("--ema", type=float, help="decay of the weights' moving average that is saved (0: none)")
+    t.add_argument("--pose-loss", type=float,
+                   help="weight of the auxiliary loss that regresses the objects' recorded poses from the views' "
+                   "keypoints (a training target only; 0: none)")
     t.add_argument("--val-fraction", type=float, default=0.1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)

@@ -29,6 +29,9 @@ class FlowTrainConfig(OptimConfig):
     left_arm_bowls: bool = True  # False: leave out the bowl attempts the left arm served (Table 2)
     augment: bool = True
     shift: int = 0  # random translation of each view by up to this many pixels (0: none), on top of ``augment``
+    # weight of an auxiliary loss: the objects' poses (the recording's environment state) regressed from the views'
+    # keypoints; a training target only, the policy never reads them (0: none)
+    pose_loss: float = 0.0
 
     def __post_init__(self) -> None:
         if self.phrasing not in PHRASINGS:
@@ -37,6 +40,8 @@ class FlowTrainConfig(OptimConfig):
             raise ValueError(f"source must be 'auto' or 'gt', got {self.source!r}")
         if self.shift < 0:
             raise ValueError(f"shift must be >= 0, got {self.shift}")
+        if self.pose_loss < 0:
+            raise ValueError(f"pose_loss must be >= 0, got {self.pose_loss}")
         if self.frame_stride < 1:
             raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride}")
 
@@ -58,6 +63,7 @@ class FlowConfig:
     predict: str = "chunk"  # what the network outputs: the velocity (pi0's) or the clean chunk (model.py says why)
     state_dim: int = 14
     action_dim: int = 14
+    pose_dim: int = 0  # outputs of the pose head (the recording's environment state; the trainer sets it); 0: none
     train: FlowTrainConfig = field(default_factory=FlowTrainConfig)
 
     def __post_init__(self) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 from services.cerebellum.flow.config import FlowConfig
 from services.common.learned.tiles import cached_tiles
 from trisystem import vocabulary
-from trisystem.dataset.columns import POLICY_FAULT
+from trisystem.dataset.columns import ENVIRONMENT_KEY, POLICY_FAULT
 from trisystem.dataset.reader import DatasetUnion, Episode
 
 # injected faults and a learned policy's frames: their actions are not the skill
@@ -38,6 +38,7 @@ class Samples:
     prompt: list[str]
     state: np.ndarray  # (N, S) float32
     chunk: np.ndarray  # (N, H, A) float32, absolute joint targets
+    poses: np.ndarray | None = None  # (N, E) float32, the recording's environment state, when the trainer wants it
 
     def __len__(self) -> int:
         return len(self.prompt)
@@ -94,11 +95,11 @@ def chunks_at(actions: np.ndarray, frames: np.ndarray, horizon: int) -> np.ndarr
 def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: FlowConfig, cache_dir: Path,
                   progress: bool = True, stride: int | None = None) -> Samples:
     """The samples of ``episodes`` (every ``stride``-th kept frame, default the recipe's), views decoded once and
-    cached."""
+    cached; with the recipe's ``pose_loss``, the objects' poses too (``ValueError`` if the recording has none)."""
     step = stride or config.train.frame_stride
     picks: list[tuple[int, int]] = []
     prompts: list[str] = []
-    states, chunks = [], []
+    states, chunks, poses = [], [], []
     for e in episodes:
         ep = ds.episode(e)
         p = frame_prompts(ep, config)
@@ -109,8 +110,14 @@ def build_samples(ds: DatasetUnion, episodes: Sequence[int], config: FlowConfig,
         prompts += [str(p[t]) for t in frames]
         states.append(ep.state[frames].astype(np.float32))
         chunks.append(chunks_at(ep.action, frames, config.horizon))
+        if config.train.pose_loss > 0:
+            if ENVIRONMENT_KEY not in ep.columns:
+                raise ValueError(f"pose_loss needs the objects' poses, but episode {e} of {ds.root} has no "
+                                 f"{ENVIRONMENT_KEY} column; record the data again (make data)")
+            poses.append(ep.columns[ENVIRONMENT_KEY][frames].astype(np.float32))
     if not picks:
         raise ValueError(f"no demonstration frames to train on in {ds.root} (labels {config.train.source!r})")
     return Samples(tiles=cached_tiles(ds, picks, config.views, cache_dir, progress),
                    episode=np.array([e for e, _ in picks]), frame=np.array([t for _, t in picks]), prompt=prompts,
-                   state=np.concatenate(states), chunk=np.concatenate(chunks))
+                   state=np.concatenate(states), chunk=np.concatenate(chunks),
+                   poses=np.concatenate(poses) if poses else None)

@@ -12,6 +12,10 @@ The condition c: each camera view through one conv encoder (weights shared acros
 ``keypoints`` spatial-softmax keypoints (image coordinates, the usual visuomotor feature), the normalized 14-D
 joint state, and the subtask's sentence embedding (``services.common.learned.text``) projected down. The velocity
 field is an MLP over the flattened chunk with residual blocks modulated by c and by tau (FiLM).
+
+With ``pose_dim``, a small head regresses the objects' poses from the keypoints alone, an auxiliary loss in
+training: the keypoints must then say where the objects are, which the flow loss alone did not make them do
+(services/cerebellum/README.md). The policy's actions never read the head.
 """
 
 from __future__ import annotations
@@ -90,7 +94,8 @@ class FlowPolicy(nn.Module):
         n_views = len(config.views.cameras)
         self.encoder = ViewEncoder(config.channels, config.keypoints)
         self.text = nn.Linear(EMBEDDING_DIM, TEXT_FEATURES)
-        cond_in = n_views * 2 * config.keypoints + config.state_dim + TEXT_FEATURES
+        features = n_views * 2 * config.keypoints
+        cond_in = features + config.state_dim + TEXT_FEATURES
         self.cond = nn.Sequential(nn.Linear(cond_in, config.hidden), nn.SiLU(), nn.Linear(config.hidden, config.hidden))
         self.time = nn.Sequential(nn.Linear(64, config.hidden), nn.SiLU())
         chunk = config.horizon * config.action_dim
@@ -99,14 +104,25 @@ class FlowPolicy(nn.Module):
         self.out = nn.Linear(config.hidden, chunk)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        self.poses = (nn.Sequential(nn.Linear(features, config.hidden), nn.SiLU(),
+                                    nn.Linear(config.hidden, config.pose_dim)) if config.pose_dim else None)
 
-    def condition(self, tiles: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """c from tiled views (B, V, n*V, 3) uint8, the normalized state (B, 14) and text embeddings (B, 384)."""
+    def features(self, tiles: torch.Tensor) -> torch.Tensor:
+        """Every view's keypoints, (B, n * 2K), from tiled views (B, V, n*V, 3) uint8."""
         b, v = tiles.shape[0], self.config.views.view_size
         x = tiles.float().div(255.0).sub(0.5).div(0.25)
         views = x.reshape(b, v, -1, v, 3).permute(0, 2, 4, 1, 3).reshape(-1, 3, v, v)  # (B * n, 3, V, V)
-        feats = self.encoder(views).reshape(b, -1)
-        return self.cond(torch.cat([feats, state, self.text(text)], dim=-1))
+        return self.encoder(views).reshape(b, -1)
+
+    def condition(self, features: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """c from the views' ``features``, the normalized state (B, 14) and text embeddings (B, 384)."""
+        return self.cond(torch.cat([features, state, self.text(text)], dim=-1))
+
+    def pose_loss(self, features: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the pose head on normalized poses (B, pose_dim)."""
+        if self.poses is None:
+            raise RuntimeError("this policy has no pose head (pose_dim 0)")
+        return nn.functional.mse_loss(self.poses(features), poses)
 
     def head(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """The network's output at flattened chunks x (B, H * A): the velocity or the clean chunk (``predict``)."""

@@ -36,7 +36,7 @@ class Policy:
         initial noise (N, H * A) of the sampler, integrated in ``steps`` Euler steps (default the config's)."""
         self.net.eval()
         with torch.inference_mode():
-            cond = self.net.condition(torch.from_numpy(np.ascontiguousarray(tiles)),
+            cond = self.net.condition(self.net.features(torch.from_numpy(np.ascontiguousarray(tiles))),
                                       torch.from_numpy(self.normalizer.state(states)), self.texts(prompts))
             out = self.net.sample(cond, noise, steps).numpy()
         return self.normalizer.actions(out, states.astype(np.float32))
