@@ -13,10 +13,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from robot_agent.twin.env import ENVIRONMENT_NAMES
 from services.cerebellum.backend import BACKENDS, ActInput
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
-from robot_agent.twin.env import ENVIRONMENT_NAMES
 from services.cerebellum.flow.data import FAULTY, build_samples, frame_prompts
 from services.cerebellum.flow.train import TrainArgs
 from services.cerebellum.server import request_seed
@@ -90,7 +90,7 @@ def test_the_pose_loss_needs_recorded_poses(recorded: Path, tmp_path: Path) -> N
     (plain / INFO_PATH).write_text(json.dumps(info))
     config = FlowConfig(horizon=10, train=FlowTrainConfig(source="gt", pose_loss=1.0))
     with pytest.raises(ValueError, match="no observation.environment_state column; record the data again"):
-        build_samples(open_dataset(plain), [0], config, tmp_path / "cache", progress=False)
+        build_samples(open_dataset(plain), [0, 1, 2], config, tmp_path / "cache", progress=False)
 
 
 def test_the_policy_reads_no_privileged_truth(checkpoint: Path) -> None:

@@ -154,7 +154,8 @@ def train(args: TrainArgs) -> dict[str, Any]:
                 "train_samples": len(tr), "val_samples": len(va) if va is not None else 0,
                 "train_samples_by_prompt": {p: tr.prompt.count(p) for p in sorted(set(tr.prompt))},
                 "phrasing": cfg.train.phrasing, "source": cfg.train.source,
-                "left_arm_bowls": cfg.train.left_arm_bowls, "pose_loss": cfg.train.pose_loss, "prompts": policy.texts.texts, "epochs": history,
+                "left_arm_bowls": cfg.train.left_arm_bowls, "pose_loss": cfg.train.pose_loss,
+                "prompts": policy.texts.texts, "epochs": history,
                 "final": history[-1] if history else {}}
 
     loop = Loop(out=out, optim=cfg.train, module=net, params=list(net.parameters()),
