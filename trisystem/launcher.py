@@ -416,19 +416,28 @@ class Stack:
             ch.process.kill()
             ch.process.wait(5)
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """SIGTERM every child, the agent first and the model servers last; SIGKILL what is left after ``timeout``."""
+    def stop(self, timeout: float = 5.0) -> list[str]:
+        """SIGTERM every child, the agent first and the model servers last; SIGKILL what is left after ``timeout``.
+
+        Returns the children still there 5 s after their SIGKILL (a process stuck in the kernel), as "name (pid N)":
+        the caller reports them rather than failing the stop of the others.
+        """
         running = [ch for ch in reversed(self.children) if ch.process is not None and ch.process.poll() is None]
         for ch in running:
             with contextlib.suppress(ProcessLookupError):
                 ch.process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout
+        stuck = []
         for ch in running:
             try:
                 ch.process.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 ch.process.kill()
-                ch.process.wait(5)
+                try:
+                    ch.process.wait(5)
+                except subprocess.TimeoutExpired:
+                    stuck.append(f"{ch.name} (pid {ch.process.pid})")
+        return stuck
 
     def __enter__(self) -> Stack:
         return self

@@ -237,9 +237,11 @@ def _up(args: argparse.Namespace) -> int:
         return 1
     finally:
         t0 = time.monotonic()
-        stack.stop()
+        stuck = stack.stop()
         restarts = f"; restarts: {supervisor.summary()}" if supervisor is not None else ""
         _say(f"stopped in {time.monotonic() - t0:.1f} s{restarts}")
+        if stuck:
+            _say(f"still there after SIGKILL: {', '.join(stuck)}")
     return 0
 
 
