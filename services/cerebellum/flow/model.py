@@ -13,9 +13,10 @@ The condition c: each camera view through one conv encoder (weights shared acros
 joint state, and the subtask's sentence embedding (``services.common.learned.text``) projected down. The velocity
 field is an MLP over the flattened chunk with residual blocks modulated by c and by tau (FiLM).
 
-With ``pose_dim``, a small head regresses the objects' poses from the keypoints alone, an auxiliary loss in
-training: the keypoints must then say where the objects are, which the flow loss alone did not make them do
-(services/cerebellum/README.md). The policy's actions never read the head.
+With ``pose_dim``, a small head regresses the objects' poses from the keypoints and the joint state (a wrist view
+places an object only with the arm's pose), an auxiliary loss in training: the keypoints must then say where the
+objects are, which the flow loss alone did not make them do (services/cerebellum/README.md). The policy's actions
+never read the head.
 """
 
 from __future__ import annotations
@@ -104,7 +105,7 @@ class FlowPolicy(nn.Module):
         self.out = nn.Linear(config.hidden, chunk)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
-        self.poses = (nn.Sequential(nn.Linear(features, config.hidden), nn.SiLU(),
+        self.poses = (nn.Sequential(nn.Linear(features + config.state_dim, config.hidden), nn.SiLU(),
                                     nn.Linear(config.hidden, config.pose_dim)) if config.pose_dim else None)
 
     def features(self, tiles: torch.Tensor) -> torch.Tensor:
@@ -118,11 +119,11 @@ class FlowPolicy(nn.Module):
         """c from the views' ``features``, the normalized state (B, 14) and text embeddings (B, 384)."""
         return self.cond(torch.cat([features, state, self.text(text)], dim=-1))
 
-    def pose_loss(self, features: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """Mean squared error of the pose head on normalized poses (B, pose_dim)."""
+    def pose(self, features: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The pose head's normalized poses (B, pose_dim) from the views' features and the normalized state."""
         if self.poses is None:
             raise RuntimeError("this policy has no pose head (pose_dim 0)")
-        return nn.functional.mse_loss(self.poses(features), poses)
+        return self.poses(torch.cat([features, state], dim=-1))
 
     def head(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """The network's output at flattened chunks x (B, H * A): the velocity or the clean chunk (``predict``)."""

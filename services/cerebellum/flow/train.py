@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig
@@ -87,7 +88,8 @@ def pose_errors(policy: P.Policy, s: Samples, rows: np.ndarray, scale: PoseScale
     and over all of them. What the views' keypoints say of the objects' positions."""
     assert s.poses is not None and policy.net.poses is not None
     with torch.no_grad():
-        out = torch.cat([policy.net.poses(policy.net.features(torch.from_numpy(np.asarray(s.tiles[r]))))
+        out = torch.cat([policy.net.pose(policy.net.features(torch.from_numpy(np.asarray(s.tiles[r]))),
+                                         torch.from_numpy(policy.normalizer.state(s.state[r])))
                          for r in np.array_split(rows, max(1, len(rows) // 128))]).numpy()
     pred = out * scale.std + scale.mean
     objects = sorted({n.rsplit(".", 1)[0] for n in scale.names})
@@ -136,7 +138,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
         features = net.features(torch.from_numpy(tiles))
         loss = net.loss(net.condition(features, states[rows], prompts[rows]), targets[rows])
         if poses is not None:
-            loss = loss + cfg.train.pose_loss * net.pose_loss(features, poses[rows])
+            loss = loss + cfg.train.pose_loss * nn.functional.mse_loss(net.pose(features, states[rows]), poses[rows])
         return loss
 
     def validate() -> dict[str, Any]:
