@@ -16,7 +16,9 @@ suffix so that they are never mistaken for labels a pipeline produced: ``subtask
 ``subtask_index_gt`` (index into ``vocabulary.load().all_texts``, -1 for none), ``anomaly_gt`` (bool) and
 ``fault_gt`` (fault kind, "" for none). The annotation pipeline writes ``subtask_<source>`` /
 ``subtask_index_<source>`` columns of the same format beside them with ``writeback.write_subtask_labels``;
-readers pick a source with ``reader.Episode.subtask``.
+readers pick a source with ``reader.Episode.subtask``. A simulator may also record LeRobot's
+``observation.environment_state`` (``DatasetConfig.environment_names``; the twin: each object's position and how
+upright it stands), a training target such as an auxiliary loss's, never a policy input.
 
 Video frames are streamed to one encoder per camera as they arrive, so memory stays flat over a long collection;
 only an episode's low-dimensional rows are held until the episode ends.
