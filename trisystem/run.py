@@ -197,12 +197,31 @@ class _Stopped(Exception):
     """SIGTERM or SIGINT reached ``trisystem up``, in start-up or while it serves."""
 
 
-def _stop_on_signal(signum: int, frame: object) -> None:
-    # Raised, not flagged: start-up must end at once too, not once every child is ready. Further signals are ignored
-    # so that none cuts the stop short (it is bounded: SIGKILL after a few seconds).
+@dataclass
+class _StopSignal:
+    """How ``trisystem up`` takes SIGTERM and SIGINT.
+
+    In start-up the handler raises, so that start-up ends at once, not once every child is ready. Once the stack
+    serves, it only records the signal and the main loop stops between two polls: raised inside ``Popen.poll()``,
+    the exception can land after ``poll`` took its lock and before the ``try`` that releases it, and the child could
+    then never be reaped (reproduced on Python 3.11). Further signals are ignored so that none cuts the stop short
+    (it is bounded: SIGKILL after a few seconds).
+    """
+
+    serving: bool = False
+    received: str | None = None
+
+    def __call__(self, signum: int, frame: object) -> None:
+        _ignore_stop_signals()
+        name = signal.Signals(signum).name
+        if not self.serving:
+            raise _Stopped(name)
+        self.received = name
+
+
+def _ignore_stop_signals() -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, signal.SIG_IGN)
-    raise _Stopped(signal.Signals(signum).name)
 
 
 def _up(args: argparse.Namespace) -> int:
@@ -214,8 +233,9 @@ def _up(args: argparse.Namespace) -> int:
         return 1
     stack = Stack(config, control_token(config.home))
     supervisor: Supervisor | None = None
-    signal.signal(signal.SIGTERM, _stop_on_signal)
-    signal.signal(signal.SIGINT, _stop_on_signal)
+    stop = _StopSignal()
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     try:
         stack.start()
         for ch in stack.children:
@@ -226,16 +246,19 @@ def _up(args: argparse.Namespace) -> int:
         links = "plaintext (loopback only)" if config.tls_dir is None else f"mutual TLS ({config.tls_dir})"
         _say(f"gRPC links: {links}")
         supervisor = Supervisor(stack, say=_say)  # before the panel is announced: a ready stack is supervised
+        stop.serving = True
         _say(f"control panel {config.http_url}/  (Ctrl-C stops everything)")
-        while True:
+        while stop.received is None:
             supervisor.poll()
             time.sleep(0.25)
+        raise _Stopped(stop.received)
     except _Stopped as e:
         _say(f"{e}: stopping")
     except StackError as e:
         print(f"trisystem up: {e}", file=sys.stderr)
         return 1
     finally:
+        _ignore_stop_signals()  # also after a StackError: no late signal cuts the stop short
         t0 = time.monotonic()
         stuck = stack.stop()
         restarts = f"; restarts: {supervisor.summary()}" if supervisor is not None else ""
