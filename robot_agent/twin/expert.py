@@ -152,6 +152,12 @@ class ExpertPlanner:
             return task.cup_roles(truth, arm=arm, side=sub.side)
         return base.object, "plate" if base.object == "large_bowl" else "large_bowl"
 
+    def grasp_site(self, truth: PrivilegedTruth, name: str, arm: str, current: np.ndarray | None = None
+                   ) -> np.ndarray:
+        """Where ``arm``'s grasp site closes on upright object ``name`` (of a bowl, the side nearer ``current``)."""
+        pos, rot = _obj(truth, name)
+        return self._grasp_pose(name, pos, rot, arm, current=current)[0]
+
     def _grasp_pose(self, name: str, pos: np.ndarray, rot: np.ndarray, arm: str, miss: bool = False,
                     current: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Grasp site target (world) and orientation for an upright object; ``miss`` puts it beside the object

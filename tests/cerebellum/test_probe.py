@@ -20,7 +20,7 @@ def test_the_scripted_expert_probed_finishes_ordered_and_its_grasps_are_on_their
     assert [next(iter(g["near"])) for g in grasps] == ["large_bowl", "small_bowl", "cup_a"]
     cup = grasps[-1]
     assert cup["arm"] == "right" and max(abs(v) for v in cup["near"]["cup_a"][:2]) < 0.01  # closed over the cup
-    assert all(g["target_cm"] < 2 for g in grasps)  # the cup's axis, each bowl's rim
+    assert all(g["expert_cm"] < 2 for g in grasps)  # where the expert planned to close
     assert ep["layout"]["cup_a"] and {k: v["on_target"] for k, v in doc["summary"]["first_grasp"].items()} == {
         "large bowl": 1, "small bowl": 1, "cup": 1}
 

@@ -3,10 +3,10 @@ subtask (the oracle Brain's rule, no Critic, no stagnation resets), so that Syst
 (no servers, no frames on the wire, no clock to keep).
 
 Per episode it reports the layout, when each goal first held, the cups that fell, and every grasp and release the
-policy commanded: where its grasp site was, how far (horizontally) it was from where the nearest object its subtask
-names is held (a cup's axis, a bowl's rim), and, for the objects within 8 cm, where they lay from it. That is where
-a policy's errors show: a grasp closed above or beside its object, a bowl let go off its target. The summary gives,
-per subtask, how far the first grasp landed.
+policy commanded: where its grasp site was, how far it was from where the scripted expert closes on the nearest
+object its subtask names (a cup from above, a bowl at its rim), and, for the objects within 8 cm, where they lay
+from it. That is where a policy's errors show: a grasp closed above or beside its object, a bowl let go off its
+target. The summary gives, per subtask, how far the first grasp landed.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from trisystem.intervals import wilson
 
 NEAR = 0.08  # m: objects reported beside a grasp or release
-ON_TARGET = 0.02  # m: a first grasp closer than this (horizontally) to where its object is held counts as on it
+ON_TARGET = 0.02  # m: a first grasp closer than this to where the expert closes counts as on its object
 
 
 def goal_names() -> dict[str, str]:
@@ -70,21 +70,16 @@ def _positions(truth: Any) -> dict[str, np.ndarray]:
     return {o.name: np.asarray(o.position) for o in truth.objects}
 
 
-def held_at(name: str) -> float:
-    """How far from its axis the expert closes on object ``name`` (m): cups are grasped whole, bowls by the rim."""
-    from robot_agent.twin.tableware import CUPS, footprint_radius
-
-    return 0.0 if name in CUPS else footprint_radius(name)
-
-
 def probe_episode(env: Any, act: Any, seed: int, cfg: ProbeConfig) -> EpisodeProbe:
     """Run one episode: ``act(observation, subtask, horizon, seed)`` returns an (H, 14) chunk."""
+    from robot_agent.twin.expert import ExpertPlanner
     from robot_agent.twin.scene import ARMS
     from services.cerebellum.flow.processor import GRIPPERS
     from trisystem import vocabulary
 
     goals = goal_names()
     vocab = vocabulary.load()
+    expert = ExpertPlanner(vocab=vocab)
     out = EpisodeProbe(seed)
     env.reset(cfg.scenario, seed)
     out.layout = {n: np.round(p, 3).tolist() for n, p in _positions(env.truth()).items()}
@@ -116,11 +111,11 @@ def probe_episode(env: Any, act: Any, seed: int, cfg: ProbeConfig) -> EpisodePro
                     near = {n: np.round(p - site, 3).tolist() for n, p in positions.items()
                             if n != "plate" and np.linalg.norm(p[:2] - site[:2]) < NEAR}
                     target = vocab.get(sub).object if sub and sub != vocab.terminal else ""
-                    off = [abs(np.linalg.norm(p[:2] - site[:2]) - held_at(n)) for n, p in positions.items()
-                           if target and n.startswith(target)]
+                    off = [np.linalg.norm(site - expert.grasp_site(truth, n, arm, site)) for n in positions
+                           if target and n.startswith(target) and n not in truth.fallen_objects]
                     out.gripper_events.append({"tick": tick, "arm": arm, "kind": "grasp" if a[g] < 0.5 else "release",
                                                "subtask": sub, "site": np.round(site, 3).tolist(), "near": near,
-                                               "target_cm": round(float(100 * min(off)), 1) if off else None})
+                                               "expert_cm": round(float(100 * min(off)), 1) if off else None})
         prev_act = a
         env.step(a)
         i += 1
@@ -153,12 +148,12 @@ def probe(backend: Any, cfg: ProbeConfig, progress: bool = True) -> Iterator[Epi
 
 
 def first_grasps(episodes: list[EpisodeProbe]) -> dict[str, dict[str, Any]]:
-    """Per subtask: how far (cm, horizontally) each episode's first grasp under it closed from where the nearest
-    object the subtask names is held; the median, and how many were within ``ON_TARGET``."""
+    """Per subtask: how far (cm) each episode's first grasp under it closed from where the expert closes on the
+    nearest object the subtask names; the median, and how many were within ``ON_TARGET``."""
     out: dict[str, dict[str, Any]] = {}
     for text, name in goal_names().items():
-        cm = [next((ev["target_cm"] for ev in e.gripper_events if ev["kind"] == "grasp" and ev["subtask"] == text
-                    and ev.get("target_cm") is not None), None) for e in episodes]
+        cm = [next((ev["expert_cm"] for ev in e.gripper_events if ev["kind"] == "grasp" and ev["subtask"] == text
+                    and ev.get("expert_cm") is not None), None) for e in episodes]
         seen = [c for c in cm if c is not None]
         out[name] = {"grasped": len(seen), "median_cm": float(np.median(seen)) if seen else None,
                      "on_target": int(sum(c < 100 * ON_TARGET for c in seen))}
