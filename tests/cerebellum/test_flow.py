@@ -58,14 +58,20 @@ def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint
                                                                  "action_std"}
 
 
-def test_samples_leave_out_faulty_frames_and_follow_the_phrasing(recorded: Path) -> None:
-    kept_any = False
-    for ep in LeRobotDataset(recorded):
+def test_samples_leave_out_faulty_frames_and_timed_out_attempts_and_follow_the_phrasing(demonstrations: Path
+                                                                                         ) -> None:
+    kept_any = faulty_any = False
+    for ep in LeRobotDataset(demonstrations):
         plain = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt")))
         kept = plain != ""
         kept_any |= bool(kept.any())
         faulty = np.isin(ep.fault, sorted(FAULTY)) | ep.anomaly
+        faulty_any |= bool(faulty.any())
         assert not (kept & faulty).any()
+        m = ep.meta
+        for start, end, outcome in zip(m["segments/start"], m["segments/end"], m["segments/outcome"], strict=True):
+            if outcome == "timeout":  # the small bowl, cut by the recording's end
+                assert not kept[start:end].any()
         single = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt", phrasing="instruction")))
         assert set(single[single != ""]) <= {VOCAB.instruction} and (single != "").sum() == kept.sum()
         explicit = frame_prompts(ep, FlowConfig(train=FlowTrainConfig(source="gt", phrasing="arm_explicit")))
@@ -76,13 +82,13 @@ def test_samples_leave_out_faulty_frames_and_follow_the_phrasing(recorded: Path)
                                          m["segments/subtask"], strict=True):
             if arm == "left" and "bowl" in text:
                 assert not (no_left[start:end] != "").any()
-    assert kept_any
+    assert kept_any and faulty_any
 
 
-def test_the_pose_loss_needs_recorded_poses(recorded: Path, tmp_path: Path) -> None:
+def test_the_pose_loss_needs_recorded_poses(demonstrations: Path, tmp_path: Path) -> None:
     """A recording made before the environment state was recorded: the trainer says what is missing."""
     plain = tmp_path / "plain"
-    shutil.copytree(recorded, plain)
+    shutil.copytree(demonstrations, plain)
     for path in LeRobotDataset(plain).data_files():
         pq.write_table(pq.read_table(path).drop_columns([ENVIRONMENT_KEY]), path)
     info = json.loads((plain / INFO_PATH).read_text())
@@ -90,7 +96,7 @@ def test_the_pose_loss_needs_recorded_poses(recorded: Path, tmp_path: Path) -> N
     (plain / INFO_PATH).write_text(json.dumps(info))
     config = FlowConfig(horizon=10, train=FlowTrainConfig(source="gt", pose_loss=1.0))
     with pytest.raises(ValueError, match="no observation.environment_state column; record the data again"):
-        build_samples(open_dataset(plain), [0, 1, 2], config, tmp_path / "cache", progress=False)
+        build_samples(open_dataset(plain), [0, 1], config, tmp_path / "cache", progress=False)
 
 
 def test_the_policy_reads_no_privileged_truth(checkpoint: Path) -> None:
@@ -184,8 +190,11 @@ def test_a_served_policy_drives_the_first_frames_then_the_expert_takes_over(chec
     assert (fault[:12] == "policy").all() and (fault[12:] != "policy").all()
     assert ep.meta["segments/fault"][0] == "policy" and ep.meta["segments/end"][0] > 12  # the expert took over
     config = FlowConfig(horizon=10, train=FlowTrainConfig(source="gt"))
+    assert not (frame_prompts(ep, config) != "").any()  # 40 frames: the attempt timed out, none is a sample
+    # as if the expert had completed the attempt in those 40 frames: the frames it drove are samples
+    ep = dataclasses.replace(ep, meta={**ep.meta, "segments/outcome": ["completed"]})
     kept = frame_prompts(ep, config) != ""
-    assert not kept[:12].any() and kept[12:].any()
+    assert not kept[:12].any() and kept[12:].all()
     # driven frames later on: the 9 frames before them would have chunks of 10 reaching into them
     later = np.full(ep.length, "", dtype=object)
     later[30:35] = "policy"

@@ -1,13 +1,14 @@
 """Training samples of the flow policy from recorded demonstrations (``trisystem.dataset``).
 
 A sample is a frame t of an episode: its tiled views, its state, its prompt and the demonstrated chunk
-actions[t : t + H] (held at the last action past the episode's end, where the robot stays). Frames are left out
-where the demonstration is not one to imitate: attempts flagged as accidents (``anomaly_gt``) and frames of an
-injected fault (a missed grasp, a drop, a hesitation, jitter) or of a learned policy before the expert took over
-(whose chunks would reach into them too); with ``left_arm_bowls`` off, also the bowl attempts
-the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the frame's subtask label
-(``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as recorded for that
-attempt, or the global instruction (the Single baseline).
+actions[t:t+H] (held at the last action past the episode's end, where the robot stays). Frames are left out where
+the demonstration is not one to imitate: attempts flagged as accidents (``anomaly_gt``), attempts the expert did not
+complete before the episode's end (outcome ``timeout``: e.g. a bowl knocked off the table, then reached for until
+the time limit), and frames of an injected fault (a missed grasp, a drop, a hesitation, jitter) or of a learned
+policy before the expert took over (whose chunks would reach into them too); with ``left_arm_bowls`` off, also the
+bowl attempts the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the frame's
+subtask label (``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as recorded
+for that attempt, or the global instruction (the Single baseline).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from trisystem.dataset.reader import DatasetUnion, Episode
 
 # injected faults and a learned policy's frames: their actions are not the skill
 FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter", POLICY_FAULT})
+TIMED_OUT = "timeout"  # a recorded attempt's outcome when the episode ended before it did
 
 
 @dataclass
@@ -44,31 +46,33 @@ class Samples:
         return len(self.prompt)
 
 
-def _attempt_of(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame: the recorded attempt's arm and arm-explicit phrasing ("" outside an attempt, or where the
-    recording predates them)."""
+def _attempt_of(ep: Episode) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame: the recorded attempt's arm, arm-explicit phrasing and outcome ("" outside an attempt, or where
+    the recording predates them)."""
     meta = ep.meta
     starts, ends = meta.get("segments/start") or [], meta.get("segments/end") or []
     arms = meta.get("segments/arm") or [""] * len(starts)
     phrasings = meta.get("segments/subtask_explicit") or [""] * len(starts)
-    arm, explicit = np.full(ep.length, "", dtype=object), np.full(ep.length, "", dtype=object)
-    for s, e, a, x in zip(starts, ends, arms, phrasings, strict=True):
-        arm[s:e], explicit[s:e] = a, x
-    return arm, explicit
+    outcomes = meta.get("segments/outcome") or [""] * len(starts)
+    arm, explicit, outcome = (np.full(ep.length, "", dtype=object) for _ in range(3))
+    for s, e, a, x, o in zip(starts, ends, arms, phrasings, outcomes, strict=True):
+        arm[s:e], explicit[s:e], outcome[s:e] = a, x, o
+    return arm, explicit, outcome
 
 
 def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
     """The prompt of every frame of ``ep`` that is a sample, "" for the frames left out."""
     tc = config.train
+    out = np.full(ep.length, "", dtype=object)
     vocab = vocabulary.load()
     labels = ep.subtask(tc.source)
-    arm, explicit = _attempt_of(ep)
+    arm, explicit, outcome = _attempt_of(ep)
     # a frame whose chunk would reach into frames a policy drove is left out too: its targets are not the expert's
     driven = np.concatenate([[0], np.cumsum(np.asarray(ep.fault, dtype=str) == POLICY_FAULT)])
-    out = np.full(ep.length, "", dtype=object)
     for t in range(ep.length):
         label = str(labels[t])
-        if not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY:
+        if (not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY
+                or outcome[t] == TIMED_OUT):
             continue
         if driven[min(t + config.horizon, ep.length)] > driven[t]:
             continue
