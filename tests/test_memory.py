@@ -17,7 +17,9 @@ def rss_kib():
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = (ctypes.c_void_p,)
-libc.free(libc.malloc(450_000))  # glibc now raises its threshold above a frame's size
+# glibc now raises its threshold above a frame's size. A block this large cannot come from a chunk that the imports
+# left free in the heap (a 450 kB one sometimes did), so it is mapped, and its free is what raises the threshold.
+libc.free(libc.malloc(4_000_000))
 before = rss_kib()
 frames, pins = [], []
 for _ in range(200):  # 200 raw frames, each followed by a small block that stays (pinning the heap above it)
@@ -49,7 +51,7 @@ from trisystem.memory import HeapCollector, heap_stats
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = (ctypes.c_void_p,)
-libc.free(libc.malloc(450_000))
+libc.free(libc.malloc(4_000_000))  # mapped, and freed: the threshold rises above a frame's size
 start = heap_stats()
 frames = [libc.malloc(450_000) for _ in range(200)]
 held = heap_stats()
