@@ -17,8 +17,8 @@ def rss_kib():
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = (ctypes.c_void_p,)
-# glibc now raises its threshold above a frame's size. A block this large cannot come from a chunk that the imports
-# left free in the heap (a 450 kB one sometimes did), so it is mapped, and its free is what raises the threshold.
+# glibc now raises its threshold above a frame's size: freeing a mapped block does. Primed with 450 kB after these
+# imports, the frames were mapped all the same (their RSS went back at free); 4 MB is above any chunk left free.
 libc.free(libc.malloc(4_000_000))
 before = rss_kib()
 frames, pins = [], []

@@ -153,7 +153,7 @@ def first_grasps(episodes: list[EpisodeProbe]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for text, name in goal_names().items():
         cm = [next((ev["expert_cm"] for ev in e.gripper_events if ev["kind"] == "grasp" and ev["subtask"] == text
-                    and ev.get("expert_cm") is not None), None) for e in episodes]
+                    and ev["expert_cm"] is not None), None) for e in episodes]
         seen = [c for c in cm if c is not None]
         out[name] = {"grasped": len(seen), "median_cm": float(np.median(seen)) if seen else None,
                      "on_target": int(sum(c < 100 * ON_TARGET for c in seen))}

@@ -3,12 +3,12 @@
 A sample is a frame t of an episode: its tiled views, its state, its prompt and the demonstrated chunk
 actions[t:t+H] (held at the last action past the episode's end, where the robot stays). Frames are left out where
 the demonstration is not one to imitate: attempts flagged as accidents (``anomaly_gt``), attempts the expert did not
-complete before the episode's end (outcome ``timeout``: e.g. a bowl knocked off the table, then reached for until
-the time limit), and frames of an injected fault (a missed grasp, a drop, a hesitation, jitter) or of a learned
-policy before the expert took over (whose chunks would reach into them too); with ``left_arm_bowls`` off, also the
-bowl attempts the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the frame's
-subtask label (``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as recorded
-for that attempt, or the global instruction (the Single baseline).
+complete before the episode's end (outcome ``timeout``: e.g. an episode whose large bowl went off the table and
+stayed there until the time limit), and frames of an injected fault (a missed grasp, a drop, a hesitation, jitter)
+or of a learned policy before the expert took over (whose chunks would reach into them too); with ``left_arm_bowls``
+off, also the bowl attempts the left arm served (the twin's recorded attempts, ``segments/arm``). The prompt is the
+frame's subtask label (``subtask_auto`` by default, the paper's; ``gt`` when named), its arm-explicit phrasing as
+recorded for that attempt, or the global instruction (the Single baseline).
 """
 
 from __future__ import annotations

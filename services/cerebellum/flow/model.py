@@ -14,9 +14,8 @@ joint state, and the subtask's sentence embedding (``services.common.learned.tex
 field is an MLP over the flattened chunk with residual blocks modulated by c and by tau (FiLM).
 
 With ``pose_dim``, a small head regresses the objects' poses from the keypoints and the joint state (a wrist view
-places an object only with the arm's pose), an auxiliary loss in training: the keypoints must then say where the
-objects are, which the flow loss alone did not make them do (services/cerebellum/README.md). The policy's actions
-never read the head.
+places an object only with the arm's pose), an auxiliary loss in training, so that the keypoints must say where
+the objects are. The policy's actions never read the head.
 """
 
 from __future__ import annotations

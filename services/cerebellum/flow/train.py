@@ -115,7 +115,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     train_eps, val_eps = split_episodes(ds.num_episodes, args.val_fraction, args.seed)
     tr = build_samples(ds, train_eps, cfg, args.cache, args.progress)
     va = build_samples(ds, val_eps, cfg, args.cache, args.progress, stride=VAL_STRIDE) if val_eps else None
-    scale = None
+    scale: PoseScale | None = None
     if tr.poses is not None:
         scale = PoseScale.fit(tr.poses, _pose_names(ds))
         cfg = dataclasses.replace(cfg, pose_dim=tr.poses.shape[1])
@@ -129,7 +129,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     prompts = policy.texts(tr.prompt)
     val_rows = validation_rows(len(va), args.max_val, args.seed) if va is not None else None
 
-    poses = torch.from_numpy(scale(tr.poses)) if scale is not None and tr.poses is not None else None
+    poses = torch.from_numpy(scale(tr.poses)) if scale is not None else None
 
     def batch_loss(rows: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         tiles = np.asarray(tr.tiles[rows])
