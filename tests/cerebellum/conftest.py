@@ -27,5 +27,5 @@ def checkpoint(demonstrations: Path, tmp_path_factory: pytest.TempPathFactory) -
     assert cli.main(["cerebellum", "train", "--data", str(demonstrations), "--out", str(out), "--source", "gt",
                      "--epochs", "1", "--batch-size", "16", "--frame-stride", "3", "--horizon", "10",
                      "--val-fraction", "0.34", "--threads", "1", "--quiet",
-                     "--shift", "2", "--ema", "0.9", "--pose-loss", "0.5"]) == 0
+                     "--shift", "2", "--ema", "0.9", "--pose-loss", "0.5", "--pose-condition"]) == 0
     return out

@@ -18,6 +18,7 @@ from services.cerebellum.backend import BACKENDS, ActInput
 from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig, FlowTrainConfig
 from services.cerebellum.flow.data import FAULTY, build_samples, frame_prompts
+from services.cerebellum.flow.processor import GRIPPERS, Normalizer, relative_mask
 from services.cerebellum.flow.train import TrainArgs
 from services.cerebellum.server import request_seed
 from services.common.backend import load_backend
@@ -54,8 +55,9 @@ def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint
     assert 0 < val["pose_error_cm"] < 60
     meta = json.loads((checkpoint / "flow.json").read_text())
     assert meta["config"]["pose_dim"] == len(ENVIRONMENT_NAMES) and meta["config"]["train"]["pose_loss"] == 0.5
+    assert meta["config"]["pose_condition"] and meta["config"]["relative_arms"]
     assert meta["val_episodes"] and set(meta["normalizer"]) == {"state_mean", "state_std", "action_mean",
-                                                                 "action_std"}
+                                                                 "action_std", "relative"}
 
 
 def test_samples_leave_out_faulty_frames_and_timed_out_attempts_and_follow_the_phrasing(demonstrations: Path
@@ -116,6 +118,29 @@ def _request(obs: RobotObservation, subtask: str, epoch: int, robot: str = "r0")
     req = cerebellum_pb2.ActRequest(subtask=subtask, epoch=epoch)
     observation_to_proto(obs, robot_id=robot, seq=epoch, capture_time=0.0, out=req.observation)
     return req
+
+
+def test_arm_actions_relative_or_absolute_decode_to_the_demonstrated_chunk() -> None:
+    rng = np.random.default_rng(0)
+    states, chunks = rng.normal(0, 0.5, (8, 14)).astype(np.float32), rng.normal(0, 0.5, (8, 5, 14)).astype(np.float32)
+    moved = states + 0.1
+    for arms in (True, False):
+        norm = Normalizer.fit(states, chunks, relative_mask(14, arms))
+        np.testing.assert_allclose(norm.actions(norm.target(chunks, states), states), chunks, atol=1e-5)
+        # relative: the same targets from a moved state move the chunk with it; absolute: they stay where they lead
+        shifted = norm.actions(norm.target(chunks, states), moved) - chunks
+        arm = [j for j in range(14) if j not in GRIPPERS]
+        np.testing.assert_allclose(shifted[..., arm], 0.1 if arms else 0.0, atol=1e-5)
+        np.testing.assert_allclose(shifted[..., list(GRIPPERS)], 0.0, atol=1e-5)
+    old = Normalizer.fit(states, chunks, relative_mask(14)).to_json()
+    del old["relative"]  # a checkpoint written before the switch took the arms relative
+    np.testing.assert_array_equal(Normalizer.from_json(old).relative, relative_mask(14))
+
+
+def test_pose_condition_needs_the_pose_loss() -> None:
+    with pytest.raises(ValueError, match="pose_condition"):
+        FlowConfig(pose_condition=True)
+    assert FlowConfig(pose_condition=True, train=FlowTrainConfig(pose_loss=1.0)).pose_condition
 
 
 def test_the_caller_seeds_the_noise_when_it_sets_sample_seed() -> None:

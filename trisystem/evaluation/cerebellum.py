@@ -26,6 +26,10 @@ def _train(args: argparse.Namespace) -> int:
     cfg = get_config(args.recipe)
     top = {k: v for k, v in (("horizon", args.horizon), ("steps", args.steps), ("predict", args.predict),
                              ("keypoints", args.keypoints)) if v is not None}
+    if args.pose_condition:
+        top["pose_condition"] = True
+    if args.absolute_arms:
+        top["relative_arms"] = False
     if args.view_size:
         top["views"] = dataclasses.replace(cfg.views, view_size=args.view_size)
     train_over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
@@ -98,6 +102,10 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--pose-loss", type=float,
                    help="weight of the auxiliary loss that regresses the objects' recorded poses from the views' "
                    "keypoints (a training target only; 0: none)")
+    t.add_argument("--pose-condition", action="store_true",
+                   help="the condition also reads the pose head's estimate of the objects' poses (needs --pose-loss)")
+    t.add_argument("--absolute-arms", action="store_true",
+                   help="predict the arms' joint targets absolute, not relative to the state")
     t.add_argument("--val-fraction", type=float, default=0.1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)

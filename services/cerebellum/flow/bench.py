@@ -15,7 +15,7 @@ from services.cerebellum.flow.backend import DEFAULT_CHECKPOINT, FlowCerebellum
 from services.cerebellum.flow.config import get_config
 from services.cerebellum.flow.model import FlowPolicy
 from services.cerebellum.flow.policy import Policy
-from services.cerebellum.flow.processor import Normalizer, TextTable
+from services.cerebellum.flow.processor import Normalizer, TextTable, relative_mask
 from services.common.learned.bench import latency, one_thread
 from trisystem import vocabulary
 from trisystem.observation import RobotObservation
@@ -29,7 +29,7 @@ def _fresh_checkpoint(out: Path) -> None:
     texts = [s.text for s in vocabulary.load().subtasks]
     n, a = cfg.state_dim, cfg.action_dim
     norm = Normalizer(np.zeros(n, np.float32), np.ones(n, np.float32), np.zeros(a, np.float32),
-                      np.ones(a, np.float32))
+                      np.ones(a, np.float32), relative_mask(a))
     Policy(cfg, FlowPolicy(cfg), norm, TextTable(texts)).save(out)
 
 

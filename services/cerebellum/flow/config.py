@@ -61,14 +61,20 @@ class FlowConfig:
     horizon: int = 20
     steps: int = 10
     predict: str = "chunk"  # what the network outputs: the velocity (pi0's) or the clean chunk (model.py says why)
+    relative_arms: bool = True  # arm actions relative to the state (pi0's for ALOHA) or absolute (processor.py)
     state_dim: int = 14
     action_dim: int = 14
     pose_dim: int = 0  # outputs of the pose head (the recording's environment state; the trainer sets it); 0: none
+    # the condition also reads the pose head's estimate of where the objects are (from the views and the state, never
+    # the recording's poses): the chunk then depends on a few numbers, not on 192 keypoints (needs ``pose_loss``)
+    pose_condition: bool = False
     train: FlowTrainConfig = field(default_factory=FlowTrainConfig)
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.steps < 1:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon} and {self.steps}")
+        if self.pose_condition and self.train.pose_loss <= 0:
+            raise ValueError("pose_condition reads the pose head, which only pose_loss > 0 trains")
         if self.predict not in PREDICTS:
             raise ValueError(f"predict must be one of {PREDICTS}, got {self.predict!r}")
 

@@ -15,7 +15,8 @@ field is an MLP over the flattened chunk with residual blocks modulated by c and
 
 With ``pose_dim``, a small head regresses the objects' poses from the keypoints and the joint state (a wrist view
 places an object only with the arm's pose), an auxiliary loss in training, so that the keypoints must say where
-the objects are. The policy's actions never read the head.
+the objects are. Its actions read the head only with ``pose_condition``, and then its estimate, made from the views
+and the state like everything else the policy reads.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ class FlowPolicy(nn.Module):
         self.encoder = ViewEncoder(config.channels, config.keypoints)
         self.text = nn.Linear(EMBEDDING_DIM, TEXT_FEATURES)
         features = n_views * 2 * config.keypoints
-        cond_in = features + config.state_dim + TEXT_FEATURES
+        cond_in = features + config.state_dim + TEXT_FEATURES + (config.pose_dim if config.pose_condition else 0)
         self.cond = nn.Sequential(nn.Linear(cond_in, config.hidden), nn.SiLU(), nn.Linear(config.hidden, config.hidden))
         self.time = nn.Sequential(nn.Linear(64, config.hidden), nn.SiLU())
         chunk = config.horizon * config.action_dim
@@ -115,8 +116,12 @@ class FlowPolicy(nn.Module):
         return self.encoder(views).reshape(b, -1)
 
     def condition(self, features: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """c from the views' ``features``, the normalized state (B, 14) and text embeddings (B, 384)."""
-        return self.cond(torch.cat([features, state, self.text(text)], dim=-1))
+        """c from the views' ``features``, the normalized state (B, 14) and text embeddings (B, 384), and with
+        ``pose_condition`` the pose head's estimate from the first two."""
+        parts = [features, state, self.text(text)]
+        if self.config.pose_condition:
+            parts.append(self.pose(features, state))
+        return self.cond(torch.cat(parts, dim=-1))
 
     def pose(self, features: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The pose head's normalized poses (B, pose_dim) from the views' features and the normalized state."""

@@ -2,8 +2,9 @@
 subtask texts' embeddings. Both travel with the checkpoint (``processor.json``, ``model.safetensors``).
 
 Actions are predicted relative to the current state for the arm joints (a chunk is where the arms go from here,
-which keeps the targets small and the same wherever the arms start) and absolute for the two grippers (open and
-closed are places, not motions). Each of the 14 numbers is then scaled by its mean and std over the training
+which keeps the targets small and the same wherever the arms start), or absolute with ``relative_arms`` off (a
+chunk is where the arms go, so an arm that is off its path is sent back to it), and absolute for the two grippers
+(open and closed are places, not motions). Each of the 14 numbers is then scaled by its mean and std over the training
 chunks.
 """
 
@@ -21,53 +22,51 @@ from services.common.learned.text import sentence_embeddings
 GRIPPERS = (6, 13)
 
 
-def relative_mask(action_dim: int) -> np.ndarray:
-    """1 for the joints whose action is taken relative to the state, 0 for the grippers."""
-    m = np.ones(action_dim, np.float32)
+def relative_mask(action_dim: int, arms: bool = True) -> np.ndarray:
+    """1 for the joints whose action is taken relative to the state (the arms', unless ``arms`` is False), 0 for
+    the grippers."""
+    m = np.full(action_dim, 1.0 if arms else 0.0, np.float32)
     m[list(GRIPPERS)] = 0.0
     return m
 
 
 @dataclass
 class Normalizer:
-    """Means and stds of the state and of the relative action chunk, per joint."""
+    """Means and stds of the state and of the action chunk, per joint, and which joints' actions are taken relative
+    to the state (``relative``, 1 or 0 per joint)."""
 
     state_mean: np.ndarray
     state_std: np.ndarray
     action_mean: np.ndarray
     action_std: np.ndarray
+    relative: np.ndarray
 
     @staticmethod
-    def fit(states: np.ndarray, chunks: np.ndarray) -> Normalizer:
+    def fit(states: np.ndarray, chunks: np.ndarray, relative: np.ndarray) -> Normalizer:
         """From training states (N, S) and their absolute action chunks (N, H, A)."""
-        rel = relative(chunks, states)
-        return Normalizer(states.mean(0), np.maximum(states.std(0), 1e-3), rel.reshape(-1, rel.shape[-1]).mean(0),
-                          np.maximum(rel.reshape(-1, rel.shape[-1]).std(0), 1e-3))
+        rel = (chunks - states[:, None, :] * relative).reshape(-1, chunks.shape[-1])
+        return Normalizer(states.mean(0), np.maximum(states.std(0), 1e-3), rel.mean(0),
+                          np.maximum(rel.std(0), 1e-3), relative.astype(np.float32))
 
     def state(self, s: np.ndarray) -> np.ndarray:
         return ((s - self.state_mean) / self.state_std).astype(np.float32)
 
     def target(self, chunks: np.ndarray, states: np.ndarray) -> np.ndarray:
         """Absolute chunks (N, H, A) at states (N, S) -> the policy's normalized targets."""
-        return ((relative(chunks, states) - self.action_mean) / self.action_std).astype(np.float32)
+        return ((chunks - states[:, None, :] * self.relative - self.action_mean) / self.action_std).astype(np.float32)
 
     def actions(self, out: np.ndarray, states: np.ndarray) -> np.ndarray:
         """The policy's normalized chunks (N, H, A) at states (N, S) -> absolute joint targets."""
-        rel = out * self.action_std + self.action_mean
-        return (rel + states[:, None, :] * relative_mask(out.shape[-1])).astype(np.float32)
+        return (out * self.action_std + self.action_mean + states[:, None, :] * self.relative).astype(np.float32)
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k).astype(float).tolist() for k in ("state_mean", "state_std", "action_mean",
-                                                                     "action_std")}
+                                                                     "action_std", "relative")}
 
     @staticmethod
     def from_json(raw: dict[str, Any]) -> Normalizer:
+        raw = {"relative": relative_mask(len(raw["action_mean"])), **raw}  # written before the switch: arms relative
         return Normalizer(**{k: np.asarray(v, np.float32) for k, v in raw.items()})
-
-
-def relative(chunks: np.ndarray, states: np.ndarray) -> np.ndarray:
-    """Absolute chunks (N, H, A) -> arm joints relative to the state (N, S), grippers absolute."""
-    return chunks - states[:, None, :] * relative_mask(chunks.shape[-1])
 
 
 class TextTable:

@@ -16,7 +16,7 @@ from services.cerebellum.flow import policy as P
 from services.cerebellum.flow.config import FlowConfig
 from services.cerebellum.flow.data import Samples, build_samples
 from services.cerebellum.flow.model import FlowPolicy
-from services.cerebellum.flow.processor import Normalizer, TextTable
+from services.cerebellum.flow.processor import Normalizer, TextTable, relative_mask
 from services.common.learned.tiles import augment, random_shift
 from services.common.learned.training import Loop, RunArgs, split_episodes, validation_rows, will_resume
 from trisystem.dataset.columns import ENVIRONMENT_KEY
@@ -122,7 +122,8 @@ def train(args: TrainArgs) -> dict[str, Any]:
     if will_resume(out, args.resume):
         policy = P.load(out)
     else:
-        policy = P.Policy(cfg, FlowPolicy(cfg), Normalizer.fit(tr.state, tr.chunk), TextTable(sorted(set(tr.prompt))))
+        norm = Normalizer.fit(tr.state, tr.chunk, relative_mask(cfg.action_dim, cfg.relative_arms))
+        policy = P.Policy(cfg, FlowPolicy(cfg), norm, TextTable(sorted(set(tr.prompt))))
     net, norm = policy.net, policy.normalizer
     targets = torch.from_numpy(norm.target(tr.chunk, tr.state))
     states = torch.from_numpy(norm.state(tr.state))
