@@ -57,7 +57,7 @@ def test_training_writes_a_checkpoint_metrics_and_the_trajectory_plot(checkpoint
     assert meta["config"]["pose_dim"] == len(ENVIRONMENT_NAMES) and meta["config"]["train"]["pose_loss"] == 0.5
     assert meta["config"]["pose_condition"] and meta["config"]["relative_arms"]
     assert meta["val_episodes"] and set(meta["normalizer"]) == {"state_mean", "state_std", "action_mean",
-                                                                 "action_std", "relative"}
+                                                                 "action_std"}
 
 
 def test_samples_leave_out_faulty_frames_and_timed_out_attempts_and_follow_the_phrasing(demonstrations: Path
@@ -132,9 +132,9 @@ def test_arm_actions_relative_or_absolute_decode_to_the_demonstrated_chunk() -> 
         arm = [j for j in range(14) if j not in GRIPPERS]
         np.testing.assert_allclose(shifted[..., arm], 0.1 if arms else 0.0, atol=1e-5)
         np.testing.assert_allclose(shifted[..., list(GRIPPERS)], 0.0, atol=1e-5)
-    old = Normalizer.fit(states, chunks, relative_mask(14)).to_json()
-    del old["relative"]  # a checkpoint written before the switch took the arms relative
-    np.testing.assert_array_equal(Normalizer.from_json(old).relative, relative_mask(14))
+    raw = FlowConfig().to_json()
+    del raw["relative_arms"]  # a checkpoint written before the switch took the arms relative
+    assert FlowConfig.from_json(raw).relative_arms
 
 
 def test_pose_condition_needs_the_pose_loss() -> None:

@@ -14,7 +14,7 @@ from safetensors.torch import load_file, save_file
 
 from services.cerebellum.flow.config import FlowConfig
 from services.cerebellum.flow.model import FlowPolicy
-from services.cerebellum.flow.processor import Normalizer, TextTable
+from services.cerebellum.flow.processor import Normalizer, TextTable, relative_mask
 from services.common.learned.checkpoint import WEIGHTS_FILE, read_meta
 
 META_FILE = "flow.json"
@@ -64,4 +64,5 @@ def load(path: Path | str) -> Policy:
     net = FlowPolicy(config)
     net.load_state_dict({k: v.float() for k, v in tensors.items()})
     net.eval()
-    return Policy(config, net, Normalizer.from_json(meta["normalizer"]), TextTable(meta["prompts"], table))
+    norm = Normalizer.from_json(meta["normalizer"], relative_mask(config.action_dim, config.relative_arms))
+    return Policy(config, net, norm, TextTable(meta["prompts"], table))

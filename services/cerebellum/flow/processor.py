@@ -20,6 +20,7 @@ import torch
 from services.common.learned.text import sentence_embeddings
 
 GRIPPERS = (6, 13)
+STATISTICS = ("state_mean", "state_std", "action_mean", "action_std")  # what a checkpoint's normalizer holds
 
 
 def relative_mask(action_dim: int, arms: bool = True) -> np.ndarray:
@@ -60,13 +61,12 @@ class Normalizer:
         return (out * self.action_std + self.action_mean + states[:, None, :] * self.relative).astype(np.float32)
 
     def to_json(self) -> dict[str, Any]:
-        return {k: getattr(self, k).astype(float).tolist() for k in ("state_mean", "state_std", "action_mean",
-                                                                     "action_std", "relative")}
+        """The statistics; ``relative`` is not written, the config's ``relative_arms`` says it."""
+        return {k: getattr(self, k).astype(float).tolist() for k in STATISTICS}
 
     @staticmethod
-    def from_json(raw: dict[str, Any]) -> Normalizer:
-        raw = {"relative": relative_mask(len(raw["action_mean"])), **raw}  # written before the switch: arms relative
-        return Normalizer(**{k: np.asarray(v, np.float32) for k, v in raw.items()})
+    def from_json(raw: dict[str, Any], relative: np.ndarray) -> Normalizer:
+        return Normalizer(**{k: np.asarray(raw[k], np.float32) for k in STATISTICS}, relative=relative)
 
 
 class TextTable:
