@@ -77,12 +77,14 @@ held_out() {  # DIR SCENARIO SEED EPISODES: held-out episodes, cups on the right
 }
 
 stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single baseline's (the instruction only)
-  local args=(--data "$PAPER/a" "$PAPER/b" --seed 0 --threads 2 --cache "$DATA/flow-cache")  # the recipe's defaults
+  # exported under flow-dev until the Ordered goal is met: a checkpoint in models/cerebellum/flow becomes the default
+  local out=${FLOW_OUT:-models/cerebellum/flow-dev}
+  local args=(--data "$PAPER/a" "$PAPER/b" --recipe grasp --seed 0 --threads 2 --cache "$DATA/flow-cache")
   $T cerebellum train "${args[@]}" --out "$DATA/cerebellum/flow"
   $T cerebellum train "${args[@]}" --phrasing instruction --out "$DATA/cerebellum/single"
   $T cerebellum eval --checkpoint "$DATA/cerebellum/flow" --scenario ordered scattered --episodes 20 \
-    --json "$DATA/cerebellum/flow-eval.json"
-  $T cerebellum export --checkpoint "$DATA/cerebellum/flow" --out models/cerebellum/flow \
+    --option noise_scale=0 --robots 2 --json "$DATA/cerebellum/flow-eval.json"
+  $T cerebellum export --checkpoint "$DATA/cerebellum/flow" --out "$out" \
     --manifest models/MANIFEST.json --metrics "$DATA/cerebellum/flow-eval.json"
   $T cerebellum export --checkpoint "$DATA/cerebellum/single" --out models/cerebellum/single \
     --manifest models/MANIFEST.json

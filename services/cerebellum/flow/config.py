@@ -93,7 +93,13 @@ class FlowConfig:
         return FlowConfig(**raw)
 
 
-RECIPES: dict[str, FlowConfig] = {"small": FlowConfig()}
+# "grasp": the measures that moved the arm onto the object in services/cerebellum/README.md ("Where the arm stops"):
+# shifted views, the weights' average, the pose head read by the condition, absolute arm targets, longer training
+RECIPES: dict[str, FlowConfig] = {
+    "small": FlowConfig(),
+    "grasp": FlowConfig(name="grasp", pose_condition=True, relative_arms=False,
+                        train=FlowTrainConfig(epochs=14, shift=4, ema=0.999, pose_loss=1.0)),
+}
 
 
 def get_config(name: str, **overrides: Any) -> FlowConfig:
