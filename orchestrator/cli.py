@@ -56,6 +56,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         "first, as Algorithm 1 does)")
     parser.add_argument("--aci-window", type=int, default=SchedulerConfig.aci_window,
                         help="critic ticks over which --aci-confirm counts")
+    parser.add_argument("--settle-ticks", type=int, default=SchedulerConfig.settle_ticks,
+                        help="critic ticks after each Brain answer on which a completion does not fire yet (0: from "
+                        "the first, as Algorithm 1 does)")
     parser.add_argument("--thresholds", type=Path, default=None,
                         help='JSON {"tau_succ": {subtask: value}, "n_stag": {subtask: ticks}} (e.g. a calibration)')
     parser.add_argument("--time-limit", type=float, default=SessionConfig.time_limit_s,
@@ -121,7 +124,8 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
         deadlines=Deadlines(plan=args.plan_deadline, act=args.act_deadline, evaluate=args.evaluate_deadline),
         scheduler=SchedulerConfig(tau_succ=args.tau_succ, n_stag=args.n_stag, tau_succ_by_subtask=tau_by,
                                   n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks,
-                                  aci_confirm=args.aci_confirm, aci_window=args.aci_window),
+                                  aci_confirm=args.aci_confirm, aci_window=args.aci_window,
+                                  settle_ticks=args.settle_ticks),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon, critic_every=args.critic_every, charge=args.charge,
                               end_after_success_s=args.end_after_success),

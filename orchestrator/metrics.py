@@ -41,7 +41,8 @@ CRITIC_FRAMES_SKIPPED = Counter("trisystem_critic_frames_skipped", "Frames the C
 PREEMPTIONS = Counter("trisystem_preemptions", "Algorithm 1 triggers that preempted execution, by trigger",
                       ["robot", "reason"], registry=REGISTRY)
 TRIGGERS_WITHHELD = Counter("trisystem_triggers_withheld", "Critic ticks whose trigger condition held but did not "
-                            "preempt: held (rearm_ticks) or an <aci> not yet confirmed (aci_confirm)",
+                            "preempt: held (rearm_ticks), an <aci> not yet confirmed (aci_confirm), or a completion "
+                            "right after a Brain answer (settle_ticks)",
                             ["robot", "reason"], registry=REGISTRY)
 BRAIN_NO_PLAN = Counter("trisystem_brain_no_plan", "Brain answers refused as no plan (the model supported no "
                         "subtask with enough probability); the query is asked again", ["robot"], registry=REGISTRY)

@@ -17,8 +17,8 @@ Read it beside the paper's Algorithm 1 (and §3.4, "Dynamic Preemption Logic"); 
 The scheduler decides; the caller (``orchestrator.session``) does what a ``Decision`` says: flush the buffer A (an epoch
 bump), reset the robot, query the Brain with m. One ``on_verdict`` call is one critic tick, so N_stag counts ticks.
 
-Two extensions, each turned off by one setting (``rearm_ticks`` 0 with ``aci_confirm`` 1 is Algorithm 1 to the
-letter):
+Three extensions, each turned off by one setting (``rearm_ticks`` 0, ``aci_confirm`` 1 and ``settle_ticks`` 0 is
+Algorithm 1 to the letter):
 
 - ``SchedulerConfig.rearm_ticks`` (20 by default): once ``<aci>`` or "g completed" has fired, the same condition on
   the following ticks (the ``<aci>`` run goes on; V_t stays above tau_succ after the Brain answered g again) is
@@ -30,6 +30,10 @@ letter):
   ``<aci>`` once that many of the last ``aci_window`` critic ticks since the last trigger said ``<aci>``; an
   unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why: many of a learned Critic's false ``<aci>``
   are single ticks, while a real accident keeps coming back.
+- ``SchedulerConfig.settle_ticks`` (20 by default): l.10 fires only from the critic tick after the first
+  ``settle_ticks`` ticks that judged the subtask the Brain last named; a completion seen earlier is withheld
+  (``settling``). Why: right after a switch the frame still shows the previous subtask's end, and a Critic that
+  reads the scene more than its prompt calls the new subtask done on those first frames.
 
 What each extension measured is in ``services/critic/learned/README.md``.
 
@@ -57,7 +61,7 @@ from trisystem.vocabulary import Vocabulary
 
 Trigger = Literal["anomaly", "completed", "stagnation"]
 BrainReason = Literal["start", "completed", "anomaly", "stagnation", "chunk"]
-Withheld = Literal["held", "unconfirmed"]
+Withheld = Literal["held", "unconfirmed", "settling"]
 
 
 class Mode(StrEnum):
@@ -79,6 +83,7 @@ class SchedulerConfig:
     rearm_ticks: int = 20  # a trigger that fired is held this many ticks while its condition persists (module doc)
     aci_confirm: int = ACI_CONFIRM  # <aci> ticks among the last aci_window before l.8 fires (module doc)
     aci_window: int = ACI_WINDOW
+    settle_ticks: int = 20  # critic ticks after a Brain answer on which l.10 does not fire yet (module doc)
 
     def __post_init__(self) -> None:
         for name, tau in {"default": self.tau_succ, **self.tau_succ_by_subtask}.items():
@@ -89,6 +94,8 @@ class SchedulerConfig:
                 raise ValueError(f"n_stag for {name}: {n} must be a whole number of critic ticks >= 1")
         if int(self.rearm_ticks) != self.rearm_ticks or self.rearm_ticks < 0:
             raise ValueError(f"rearm_ticks: {self.rearm_ticks} must be a whole number of critic ticks >= 0")
+        if int(self.settle_ticks) != self.settle_ticks or self.settle_ticks < 0:
+            raise ValueError(f"settle_ticks: {self.settle_ticks} must be a whole number of critic ticks >= 0")
         GateConfig(self.aci_confirm, self.aci_window)  # raises for bad values
 
     @property
@@ -116,7 +123,8 @@ class BrainQuery:
 @dataclass(frozen=True)
 class Decision:
     """What one critic tick asks for. ``trigger`` None: keep executing (``withheld`` says when a trigger's condition
-    held but an extension kept it back: ``held`` by rearm_ticks, ``unconfirmed`` by the <aci> gate). Otherwise flush
+    held but an extension kept it back: ``held`` by rearm_ticks, ``unconfirmed`` by the <aci> gate, ``settling`` by
+    settle_ticks). Otherwise flush
     A, reset the robot if ``reset_robot``, and query the Brain with ``memory``."""
 
     trigger: Trigger | None = None
@@ -135,6 +143,7 @@ class Decision:
 CONTINUE = Decision()
 HELD = Decision(withheld="held")
 UNCONFIRMED = Decision(withheld="unconfirmed")
+SETTLING = Decision(withheld="settling")
 
 
 class Scheduler:
@@ -159,6 +168,7 @@ class Scheduler:
         self._held_run = 0
         self._gate = AciGate(self.config.gate)
         self.unconfirmed_ticks = 0  # <aci> ticks that did not fire for want of confirmation (all episode)
+        self._answered_at = 0  # ``ticks`` when the Brain last answered (settle_ticks counts from there)
         if self.mode is Mode.SINGLE:
             self.subtask = self.instruction  # single-system: l straight to the Cerebellum
 
@@ -198,6 +208,7 @@ class Scheduler:
         if subtask != self.subtask:
             self.held = None  # a new question: every trigger is armed
         self.subtask = subtask
+        self._answered_at = self.ticks
 
     def on_verdict(self, verdict: Verdict) -> Decision:
         """One critic tick (l.5-l.17) for the verdict y_t / V_t on the active subtask g_t."""
@@ -232,9 +243,12 @@ class Scheduler:
             if self.held == "anomaly" or (self.held == "completed" and not done):
                 self.held = None  # the condition cleared: armed again
             if done:  # l.10
-                if not self._holds("completed"):
+                if self.ticks - self._answered_at <= self.config.settle_ticks:
+                    outcome = SETTLING
+                elif not self._holds("completed"):
                     return self._preempt("completed", self.vocab.completed(g))  # l.11
-                outcome = HELD
+                else:
+                    outcome = HELD
         if self.t_stag >= self.config.n_stag_for(g):  # l.12
             return self._preempt("stagnation", self.vocab.memory_stagnation, reset_robot=True)  # l.13
         return outcome

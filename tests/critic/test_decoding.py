@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from services.critic.learned import model as M
@@ -46,3 +47,21 @@ def test_non_finite_logits_are_no_verdict():
     logits[0, 3] = float("nan")
     logits[1, 4] = float("inf")
     assert [d.verdict.kind for d in decode_logits(critic, logits)] == ["no_verdict", "no_verdict"]
+
+
+def test_expected_value_answers_between_two_distant_bins():
+    critic = M.build(M.get_recipe("tiny", view_size=32))
+    ids = critic.verdicts.ids
+    logits = torch.full((1, len(critic.tokenizer)), -30.0)
+    logits[0, ids[22]] = 10.2  # bin 22 (V = -0.78) slightly more likely than bin 99 (V = -0.01)
+    logits[0, ids[99]] = 10.0
+    (by_bin,) = decode_logits(critic, logits, DecodeConfig(value="bin"))
+    (by_mean,) = decode_logits(critic, logits, DecodeConfig(value="expected"))
+    assert by_bin.verdict.bin == 22
+    assert by_mean.verdict.bin == round(100 * (1 + by_mean.expected_value)) and 55 <= by_mean.verdict.bin <= 60
+    assert by_mean.verdict.text == str(by_mean.verdict.bin)
+
+
+def test_value_must_be_a_known_rule():
+    with pytest.raises(ValueError, match="value"):
+        DecodeConfig(value="median")

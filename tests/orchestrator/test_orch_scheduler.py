@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from orchestrator.scheduler import CONTINUE, HELD, UNCONFIRMED, BrainQuery, Mode, Scheduler, SchedulerConfig
+from orchestrator.scheduler import CONTINUE, HELD, SETTLING, UNCONFIRMED, BrainQuery, Mode, Scheduler, SchedulerConfig
 from trisystem import vocabulary
 from trisystem.progress import N_STAG, TAU_SUCC, value_to_bin
 from trisystem.verdict import Verdict
@@ -25,7 +25,8 @@ NO_VERDICT = Verdict(kind="no_verdict", text="banana")
 
 
 def tri(config: SchedulerConfig | None = None) -> Scheduler:
-    s = Scheduler(VOCAB, Mode.TRI, config)
+    """A tri-mode scheduler that has started on G0; by default without the settle extension (tested on its own)."""
+    s = Scheduler(VOCAB, Mode.TRI, config or SchedulerConfig(settle_ticks=0))
     assert s.start() == BrainQuery(reason="start", memory="")
     s.on_brain_answer(G0)
     return s
@@ -38,7 +39,7 @@ def test_defaults_are_the_papers() -> None:
 
 
 # Algorithm 1 to the letter: a trigger fires on every tick its condition holds, <aci> on its first tick.
-LETTER = SchedulerConfig(rearm_ticks=0, aci_confirm=1)
+LETTER = SchedulerConfig(settle_ticks=0, rearm_ticks=0, aci_confirm=1)
 
 
 def test_without_rearm_a_persisting_condition_fires_on_every_tick() -> None:
@@ -50,7 +51,7 @@ def test_without_rearm_a_persisting_condition_fires_on_every_tick() -> None:
 
 
 def test_rearm_holds_a_rejected_completion_until_v_drops_or_rearm_ticks_pass() -> None:
-    s = tri(SchedulerConfig(rearm_ticks=3))
+    s = tri(SchedulerConfig(settle_ticks=0, rearm_ticks=3))
     assert s.on_verdict(progress(-0.01)).trigger == "completed"
     s.on_brain_answer(G0)  # rejected: the Brain names the same subtask
     assert [s.on_verdict(progress(-0.01)) for _ in range(3)] == [HELD] * 3
@@ -62,14 +63,14 @@ def test_rearm_holds_a_rejected_completion_until_v_drops_or_rearm_ticks_pass() -
 
 
 def test_rearm_a_new_subtask_is_a_new_question() -> None:
-    s = tri(SchedulerConfig(rearm_ticks=3))
+    s = tri(SchedulerConfig(settle_ticks=0, rearm_ticks=3))
     assert s.on_verdict(progress(-0.01)).trigger == "completed"
     s.on_brain_answer(G1)
     assert s.on_verdict(progress(-0.01)).trigger == "completed"
 
 
 def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
-    s = tri(SchedulerConfig(rearm_ticks=20, n_stag=4, aci_confirm=1))
+    s = tri(SchedulerConfig(settle_ticks=0, rearm_ticks=20, n_stag=4, aci_confirm=1))
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
     s.on_brain_answer(G0)
     assert [s.on_verdict(ANOMALY) for _ in range(3)] == [HELD] * 3
@@ -87,8 +88,33 @@ def test_rearm_ticks_must_be_whole_and_not_negative() -> None:
         SchedulerConfig(rearm_ticks=-1)
 
 
+def test_settle_withholds_a_completion_on_the_first_ticks_after_each_brain_answer() -> None:
+    s = tri(SchedulerConfig(settle_ticks=3))
+    assert [s.on_verdict(progress(-0.01)) for _ in range(3)] == [SETTLING] * 3  # the previous subtask's end in view
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"  # the fourth tick after the answer
+    s.on_brain_answer(G1)
+    assert s.on_verdict(progress(-0.5)) is CONTINUE
+    assert [s.on_verdict(progress(-0.01)) for _ in range(2)] == [SETTLING] * 2  # counted from G1's answer
+    assert s.on_verdict(progress(-0.01)).trigger == "completed"
+    assert s.t_stag == 0 and s.triggers == {"completed": 2}
+
+
+def test_settle_leaves_aci_and_stagnation_alone() -> None:
+    s = tri(SchedulerConfig(settle_ticks=10, aci_confirm=1, n_stag=2))
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"  # an accident right after an answer still fires
+    s.on_brain_answer(G0)
+    assert s.on_verdict(progress(-0.5)) is CONTINUE
+    assert s.on_verdict(progress(-0.6)) is CONTINUE
+    assert s.on_verdict(progress(-0.6)).trigger == "stagnation"
+
+
+def test_settle_ticks_must_be_whole_and_not_negative() -> None:
+    with pytest.raises(ValueError, match="settle_ticks"):
+        SchedulerConfig(settle_ticks=-1)
+
+
 def test_aci_fires_once_confirmed_within_the_window() -> None:
-    s = tri(SchedulerConfig(aci_confirm=2, aci_window=3, n_stag=20))
+    s = tri(SchedulerConfig(settle_ticks=0, aci_confirm=2, aci_window=3, n_stag=20))
     assert s.on_verdict(ANOMALY) is UNCONFIRMED  # one <aci> tick: not yet
     assert s.t_stag == 1  # counted as a tick without progress
     assert [s.on_verdict(progress(-0.5)) for _ in range(2)] == [CONTINUE] * 2
@@ -147,7 +173,7 @@ def test_completion_trigger_is_strictly_above_tau() -> None:
 
 
 def test_stagnation_trigger_resets_robot_at_n_stag() -> None:
-    s = tri(SchedulerConfig(n_stag=5))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=5))
     s.on_verdict(progress(-0.5))
     for _ in range(4):
         assert s.on_verdict(progress(-0.6)) is CONTINUE
@@ -167,7 +193,7 @@ def test_paper_n_stag_counts_180_ticks() -> None:
 
 
 def test_reset_only_on_stagnation() -> None:
-    s = tri(SchedulerConfig(n_stag=2, aci_confirm=1))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=2, aci_confirm=1))
     for verdict in (ANOMALY, progress(-0.01)):
         s.on_brain_answer(G0)
         d = s.on_verdict(verdict)
@@ -176,7 +202,7 @@ def test_reset_only_on_stagnation() -> None:
 
 def test_priority_anomaly_over_completion_and_stagnation() -> None:
     # <aci> carries no V_t, so it can coincide only with a stagnation count already at the limit - 1.
-    s = tri(SchedulerConfig(n_stag=2, aci_confirm=1))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=2, aci_confirm=1))
     s.on_verdict(progress(-0.5))
     s.on_verdict(progress(-0.5))  # t_stag = 1: the next non-improving tick would stagnate
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
@@ -184,7 +210,7 @@ def test_priority_anomaly_over_completion_and_stagnation() -> None:
 
 def test_priority_completion_over_stagnation() -> None:
     # A tick above tau that is not a new maximum also satisfies t_stag >= N_stag: completion wins (l.10 before l.12).
-    s = tri(SchedulerConfig(n_stag=1, tau_succ=-0.05))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=1, tau_succ=-0.05))
     s.v_max = -0.01  # a maximum above the coming value, so this tick does not improve on it
     d = s.on_verdict(progress(-0.02))
     assert s.triggers == {"completed": 1}
@@ -199,7 +225,7 @@ def test_no_trigger_holds_state() -> None:
 
 
 def test_no_verdict_is_counted_not_acted_on() -> None:
-    s = tri(SchedulerConfig(n_stag=1))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=1))
     s.on_verdict(progress(-0.5))
     for _ in range(10):
         assert s.on_verdict(NO_VERDICT) is CONTINUE
@@ -207,7 +233,7 @@ def test_no_verdict_is_counted_not_acted_on() -> None:
 
 
 def test_per_subtask_thresholds() -> None:
-    config = SchedulerConfig(tau_succ_by_subtask={G0: -0.2}, n_stag_by_subtask={G1: 2})
+    config = SchedulerConfig(settle_ticks=0, tau_succ_by_subtask={G0: -0.2}, n_stag_by_subtask={G1: 2})
     s = tri(config)
     assert s.on_verdict(progress(-0.15)).trigger == "completed"  # G0's own tau
     s.on_brain_answer(G1)
@@ -268,7 +294,7 @@ def test_tri_mode_needs_no_brain_per_chunk() -> None:
 
 
 def test_trigger_counts() -> None:
-    s = tri(SchedulerConfig(n_stag=1, aci_confirm=1))
+    s = tri(SchedulerConfig(settle_ticks=0, n_stag=1, aci_confirm=1))
     s.on_verdict(ANOMALY)
     s.on_brain_answer(G0)
     s.on_verdict(progress(-0.01))

@@ -40,6 +40,7 @@ class Florence2CriticOptions(BackendOptions):
     constrained: bool = True
     min_valid_mass: float = 0.5
     aci_threshold: float | None = None  # None: the checkpoint's calibration, else 0.5
+    value: str = "expected"  # the bin answered: the most likely, or the nearest to the expectation (decoding.py)
     image_size: int = 224  # the camera frames the robot sends; the model resizes them to its views
 
     def __post_init__(self) -> None:
@@ -65,7 +66,7 @@ class Florence2Critic(CriticBackend):
         self.sha256 = ""
         self.calibration: dict = {}
         self.decode = DecodeConfig(constrained=o.constrained, min_valid_mass=o.min_valid_mass,
-                                   aci_threshold=0.5 if o.aci_threshold is None else o.aci_threshold)
+                                   aci_threshold=0.5 if o.aci_threshold is None else o.aci_threshold, value=o.value)
         self.vocab = vocabulary.load(o.task)
 
     def load(self) -> None:
@@ -100,7 +101,7 @@ class Florence2Critic(CriticBackend):
         extra = {"recipe": critic.recipe.name, "view_size": str(critic.recipe.view_size),
                  "layout": "tiled row: " + " | ".join(critic.recipe.cameras),
                  "parameters": str(critic.num_parameters()), "constrained": str(self.decode.constrained).lower(),
-                 "aci_threshold": str(self.decode.aci_threshold)}
+                 "aci_threshold": str(self.decode.aci_threshold), "value": self.decode.value}
         if self.calibration:
             extra["tau_succ"] = json.dumps({g: c["tau_succ"] for g, c in self.calibration["subtasks"].items()})
         return Card(backend=self.name, checkpoint_sha256=self.sha256, cameras=critic.recipe.cameras, bins=BINS,

@@ -2,7 +2,9 @@
 
 Constrained decoding (the default) reads the first decoder step's distribution and keeps only the 102 verdict
 tokens. It answers ``<aci>`` when that token holds at least ``aci_threshold`` of their probability (0.5 by default:
-the more likely kind of verdict; ``calibrate`` may tune it on validation episodes), else the most likely bin. It
+the more likely kind of verdict; ``calibrate`` may tune it on validation episodes), else a bin: the one nearest the
+bins' expectation (``value="expected"``, the default: a model torn between two distant bins answers between them
+instead of jumping to either; the README says what it measured), or the most likely one (``value="bin"``). It
 refuses to pick when the model itself does not mean a verdict: if the probability
 mass on the verdict tokens is below ``min_valid_mass`` (or the logits are not finite), the answer is ``no_verdict``
 carrying the text the model preferred, so that it is reported rather than guessed. Free decoding (greedy, for a model
@@ -17,19 +19,23 @@ import numpy as np
 import torch
 
 from services.critic.learned.model import CriticModel
-from trisystem.progress import ANOMALY_TOKEN, BINS, bin_to_value
+from trisystem.progress import ANOMALY_TOKEN, BINS, bin_to_value, value_to_bin
 from trisystem.verdict import Verdict
+
+VALUES = ("bin", "expected")
 
 
 @dataclass(frozen=True)
 class DecodeConfig:
     """``constrained``: pick among verdict tokens; ``min_valid_mass``: below it, no verdict; ``aci_threshold``:
-    the share of ``<aci>`` among the verdict tokens from which it is the answer; ``max_new_tokens`` bounds free
+    the share of ``<aci>`` among the verdict tokens from which it is the answer; ``value``: the bin answered, the
+    most likely (``bin``) or the nearest to the expectation (``expected``); ``max_new_tokens`` bounds free
     decoding."""
 
     constrained: bool = True
     min_valid_mass: float = 0.5
     aci_threshold: float = 0.5
+    value: str = "expected"
     max_new_tokens: int = 4
 
     def __post_init__(self) -> None:
@@ -39,6 +45,8 @@ class DecodeConfig:
             raise ValueError(f"aci_threshold must be in (0, 1], got {self.aci_threshold}")
         if self.max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {self.max_new_tokens}")
+        if self.value not in VALUES:
+            raise ValueError(f"value must be one of {VALUES}, got {self.value!r}")
 
 
 DEFAULT_DECODE = DecodeConfig()
@@ -92,7 +100,8 @@ def decode_logits(critic: CriticModel, logits: torch.Tensor, config: DecodeConfi
         # the verdict's kind first, then its bin: the bins share the progress mass between them, so a plain argmax
         # over all 102 tokens would let a minority <aci> win whenever the model is unsure which bin it is
         top_bin = int(valid[:-1].argmax())
-        best = int(ids[-1]) if p_aci >= config.aci_threshold else int(ids[top_bin])
+        answer = top_bin if config.value == "bin" else value_to_bin(expected, bins)
+        best = int(ids[-1]) if p_aci >= config.aci_threshold else int(ids[answer])
         text = critic.tokenizer.convert_ids_to_tokens(best)
         out.append(Decoded(parse_verdict(text, bins), mass, p_aci, expected, bin_to_value(top_bin, bins)))
     return out
