@@ -124,8 +124,7 @@ class BrainQuery:
 class Decision:
     """What one critic tick asks for. ``trigger`` None: keep executing (``withheld`` says when a trigger's condition
     held but an extension kept it back: ``held`` by rearm_ticks, ``unconfirmed`` by the <aci> gate, ``settling`` by
-    settle_ticks). Otherwise flush
-    A, reset the robot if ``reset_robot``, and query the Brain with ``memory``."""
+    settle_ticks). Otherwise flush A, reset the robot if ``reset_robot``, and query the Brain with ``memory``."""
 
     trigger: Trigger | None = None
     memory: str | None = None
