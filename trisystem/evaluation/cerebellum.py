@@ -13,7 +13,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from trisystem.evaluation.runner import add_episode_arguments
+from trisystem.evaluation.runner import add_episode_arguments, add_model_arguments, model_options
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -54,8 +54,8 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from trisystem.evaluation.runner import run_episodes
 
-    options = ((f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()) + tuple(args.option)
-    run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", options), "critic": (args.critic, ())})
+    run_episodes(args, {"brain": ("oracle", ()), "cerebellum": ("flow", model_options(args)),
+                        "critic": (args.critic, ())})
     return 0
 
 
@@ -115,10 +115,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="closed-loop episodes with the policy as System One (oracle Brain)")
-    e.add_argument("--checkpoint", default="", help="default: models/cerebellum/flow")
+    add_model_arguments(e, "models/cerebellum/flow", "noise_scale=0")
     e.add_argument("--critic", default="oracle", help="Critic backend: oracle (default) or florence2")
-    e.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="flow backend option, e.g. noise_scale=0")
     add_episode_arguments(e)
     e.set_defaults(func=_eval)
 

@@ -10,7 +10,7 @@ import shlex
 from pathlib import Path
 from typing import Any
 
-from trisystem.evaluation.runner import add_episode_arguments
+from trisystem.evaluation.runner import add_episode_arguments, add_model_arguments, model_options
 from trisystem.evaluation.triggers import audit, plot, within_budget
 from trisystem.intervals import bootstrap_mean, wilson
 
@@ -20,8 +20,7 @@ PUSH_TICKS = 3  # the issue's goal: the push preempted within 3 control ticks
 def _closed_loop(args: argparse.Namespace) -> int:
     from trisystem.evaluation.runner import run_episodes
 
-    options = ((f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()) + tuple(args.option)
-    backends = {"brain": ("oracle", ()), "cerebellum": ("scripted", ()), "critic": ("florence2", options)}
+    backends = {"brain": ("oracle", ()), "cerebellum": ("scripted", ()), "critic": ("florence2", model_options(args))}
     doc = run_episodes(args, backends, orchestrator_args=tuple(shlex.split(args.orchestrator)))
     rows = []
     for ep in doc["episodes"]:
@@ -76,9 +75,7 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     add_commands(sub)
     c = sub.add_parser("closed-loop", help="the learned Critic in the stack (scripted Cerebellum, oracle Brain), "
                                            "every trigger audited against the twin")
-    c.add_argument("--checkpoint", default="", help="default: models/critic/tiny")
-    c.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="florence2 Critic option, e.g. value=expected")
+    add_model_arguments(c, "models/critic/tiny", "value=bin")
     c.add_argument("--orchestrator", default="", help='extra orchestrator options, e.g. "--rearm-ticks 0"')
     c.add_argument("--plot", default="", help="per-episode V_t timelines (default: next to --json)")
     add_episode_arguments(c)

@@ -42,6 +42,19 @@ def add_episode_arguments(p: argparse.ArgumentParser, scenarios: bool = True) ->
     p.add_argument("--quiet", action="store_true")
 
 
+def add_model_arguments(p: argparse.ArgumentParser, default_checkpoint: str, option_example: str) -> None:
+    """``--checkpoint`` and ``--option KEY=VALUE`` of the learned backend an evaluation measures."""
+    p.add_argument("--checkpoint", default="", help=f"default: {default_checkpoint}")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"backend option, e.g. {option_example}")
+
+
+def model_options(args: argparse.Namespace) -> tuple[str, ...]:
+    """The backend options of ``add_model_arguments``: the checkpoint as an absolute path, then each ``--option``."""
+    checkpoint = (f"checkpoint={Path(args.checkpoint).resolve()}",) if args.checkpoint else ()
+    return checkpoint + tuple(args.option)
+
+
 def clock_settings(args: argparse.Namespace) -> dict[str, Any]:
     """How an evaluation's episodes are timed and ended, as its results state it."""
     return {"clock": args.clock, "charge": args.charge if args.clock == "sim" else None,
