@@ -56,6 +56,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         "first, as Algorithm 1 does)")
     parser.add_argument("--aci-window", type=int, default=SchedulerConfig.aci_window,
                         help="critic ticks over which --aci-confirm counts")
+    parser.add_argument("--aci-rearm", type=int, default=SchedulerConfig.aci_rearm,
+                        help="critic ticks in a row without <aci> that re-arm an accident trigger held by "
+                        "--rearm-ticks (1: the first such tick)")
     parser.add_argument("--settle-ticks", type=int, default=SchedulerConfig.settle_ticks,
                         help="critic ticks after each Brain answer on which a completion does not fire yet (0: from "
                         "the first, as Algorithm 1 does)")
@@ -125,7 +128,7 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
         scheduler=SchedulerConfig(tau_succ=args.tau_succ, n_stag=args.n_stag, tau_succ_by_subtask=tau_by,
                                   n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks,
                                   aci_confirm=args.aci_confirm, aci_window=args.aci_window,
-                                  settle_ticks=args.settle_ticks),
+                                  aci_rearm=args.aci_rearm, settle_ticks=args.settle_ticks),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon, critic_every=args.critic_every, charge=args.charge,
                               end_after_success_s=args.end_after_success),

@@ -22,10 +22,12 @@ Algorithm 1 to the letter):
 
 - ``SchedulerConfig.rearm_ticks`` (20 by default): once ``<aci>`` or "g completed" has fired, the same condition on
   the following ticks (the ``<aci>`` run goes on; V_t stays above tau_succ after the Brain answered g again) is
-  held for up to ``rearm_ticks`` ticks instead of firing on every one. A tick on which the condition does not hold
-  re-arms it, and so does a Brain answer naming another subtask. Why: a learned Critic keeps a wrong verdict for a
-  while, and to the letter that is one preemption (a flush and a Brain call) per tick. Held ``<aci>`` ticks count
-  toward t_stag (no progress seen).
+  held for up to ``rearm_ticks`` ticks instead of firing on every one. A tick on which V_t is not above tau_succ
+  re-arms a completion; ``aci_rearm`` (5 by default; 1 re-arms on the first) ticks in a row without ``<aci>`` re-arm
+  an accident; a Brain answer naming another subtask re-arms both. Why: a learned Critic keeps a wrong verdict for a
+  while, and to the letter that is one preemption (a flush and a Brain call) per tick; its ``<aci>`` runs flicker
+  (``<aci>``, a progress tick, ``<aci>``), and re-armed by the one progress tick they fired every 3 ticks. Held
+  ``<aci>`` ticks count toward t_stag (no progress seen).
 - ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``, 2 of 5 by default): l.8 fires on an
   ``<aci>`` once that many of the last ``aci_window`` critic ticks since the last trigger said ``<aci>``; an
   unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why: many of a learned Critic's false ``<aci>``
@@ -54,7 +56,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Literal
 
-from trisystem.aci_gate import ACI_CONFIRM, ACI_WINDOW, AciGate, GateConfig
+from trisystem.aci_gate import ACI_CONFIRM, ACI_REARM, ACI_WINDOW, AciGate, GateConfig
 from trisystem.progress import N_STAG, TAU_SUCC
 from trisystem.verdict import Verdict
 from trisystem.vocabulary import Vocabulary
@@ -83,6 +85,7 @@ class SchedulerConfig:
     rearm_ticks: int = 20  # a trigger that fired is held this many ticks while its condition persists (module doc)
     aci_confirm: int = ACI_CONFIRM  # <aci> ticks among the last aci_window before l.8 fires (module doc)
     aci_window: int = ACI_WINDOW
+    aci_rearm: int = ACI_REARM  # ticks in a row without <aci> that re-arm a held accident trigger (module doc)
     settle_ticks: int = 20  # critic ticks after a Brain answer on which l.10 does not fire yet (module doc)
 
     def __post_init__(self) -> None:
@@ -96,12 +99,12 @@ class SchedulerConfig:
             raise ValueError(f"rearm_ticks: {self.rearm_ticks} must be a whole number of critic ticks >= 0")
         if int(self.settle_ticks) != self.settle_ticks or self.settle_ticks < 0:
             raise ValueError(f"settle_ticks: {self.settle_ticks} must be a whole number of critic ticks >= 0")
-        GateConfig(self.aci_confirm, self.aci_window)  # raises for bad values
+        _ = self.gate  # raises for bad values
 
     @property
     def gate(self) -> GateConfig:
         """The ``<aci>`` confirmation."""
-        return GateConfig(self.aci_confirm, self.aci_window)
+        return GateConfig(self.aci_confirm, self.aci_window, self.aci_rearm)
 
     def tau_for(self, subtask: str) -> float:
         """tau_succ of ``subtask``."""
@@ -239,7 +242,7 @@ class Scheduler:
             self.t_stag = 0 if v_t > self.v_max else self.t_stag + 1  # l.5
             self.v_max = max(self.v_max, v_t)  # l.6
             done = v_t > self.config.tau_for(g)
-            if self.held == "anomaly" or (self.held == "completed" and not done):
+            if (self.held == "anomaly" and self._gate.quiet) or (self.held == "completed" and not done):
                 self.held = None  # the condition cleared: armed again
             if done:  # l.10
                 if self.ticks - self._answered_at <= self.config.settle_ticks:

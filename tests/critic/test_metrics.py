@@ -106,8 +106,10 @@ def test_the_metrics_count_what_the_runtime_gate_confirms():
     assert pairs["aci_recall"] == 0.0 and pairs["false_alarms"] == 1 and aci_events(kind, GateConfig(2, 2)) == [21]
     five = compute([pred], config=MetricConfig(gate=GateConfig(confirm=2, window=5)))
     assert five["aci_recall"] == 0.0 and five["false_alarms"] == 2 and aci_events(kind, GateConfig(2, 5)) == [21, 33]
-    letter = compute([pred], config=MetricConfig(gate=GateConfig(confirm=1, window=1)))
+    letter = compute([pred], config=MetricConfig(gate=GateConfig(confirm=1, window=1, rearm=1)))
     assert letter["aci_recall"] == 1.0 and letter["false_alarms"] == 4
+    one_run = compute([pred], config=MetricConfig(gate=GateConfig(confirm=1, window=1)))
+    assert one_run["false_alarms"] == 3  # 30 and 33 are one run: 33 comes before 5 ticks without <aci>
     kind[52] = kind[55] = "anomaly"  # confirmed on frame 55 = onset + 10: just in time
     assert compute([EpisodePredictions(el, kind, value)], config=MetricConfig())["aci_recall"] == 1.0
 

@@ -79,13 +79,33 @@ def test_rearm_holds_one_aci_run_and_counts_it_as_stagnation() -> None:
     s.on_brain_answer(G0)
     assert s.on_verdict(ANOMALY).trigger == "anomaly"  # stagnation is never held: the next <aci> fires
     s.on_brain_answer(G0)
-    assert s.on_verdict(progress(-0.5)) is CONTINUE  # the run ended
+    assert [s.on_verdict(progress(-0.5 + i / 100)) for i in range(5)] == [CONTINUE] * 5  # aci_rearm: run over
     assert s.on_verdict(ANOMALY).trigger == "anomaly"
+
+
+def test_rearm_holds_a_flickering_aci_run_until_aci_rearm_ticks_pass_without_aci() -> None:
+    s = tri(SchedulerConfig(settle_ticks=0, rearm_ticks=20, aci_confirm=2, aci_window=5, aci_rearm=3))
+    assert [s.on_verdict(v).trigger for v in (ANOMALY, ANOMALY)] == [None, "anomaly"]
+    s.on_brain_answer(G0)
+    flicker = [progress(-0.5), ANOMALY, ANOMALY, progress(-0.5), progress(-0.5), ANOMALY]
+    assert [s.on_verdict(v) for v in flicker] == [CONTINUE, UNCONFIRMED, HELD, CONTINUE, CONTINUE, HELD]
+    assert [s.on_verdict(progress(-0.5)) for _ in range(3)] == [CONTINUE] * 3  # three without <aci>: re-armed
+    assert s.on_verdict(ANOMALY).trigger == "anomaly"  # confirmed by the <aci> 4 ticks back
+    assert s.triggers == {"anomaly": 2} and s.held_ticks == 2
+
+
+def test_aci_rearm_1_rearms_on_the_first_tick_without_aci() -> None:
+    s = tri(SchedulerConfig(settle_ticks=0, rearm_ticks=20, aci_confirm=2, aci_window=5, aci_rearm=1))
+    assert [s.on_verdict(v).trigger for v in (ANOMALY, ANOMALY)] == [None, "anomaly"]
+    s.on_brain_answer(G0)
+    assert [s.on_verdict(v).trigger for v in (progress(-0.5), ANOMALY, ANOMALY)] == [None, None, "anomaly"]
 
 
 def test_rearm_ticks_must_be_whole_and_not_negative() -> None:
     with pytest.raises(ValueError, match="rearm_ticks"):
         SchedulerConfig(rearm_ticks=-1)
+    with pytest.raises(ValueError, match="aci_rearm"):
+        SchedulerConfig(aci_rearm=0)
 
 
 def test_settle_withholds_a_completion_on_the_first_ticks_after_each_brain_answer() -> None:

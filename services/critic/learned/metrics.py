@@ -125,7 +125,7 @@ def other_subtask_figures(true: np.ndarray, kind: np.ndarray, value: np.ndarray,
 
 
 RUNTIME_GATE = GateConfig()  # the scheduler's defaults
-LETTER_GATE = GateConfig(confirm=1, window=1)  # Algorithm 1: every <aci> run preempts on its first frame
+LETTER_GATE = GateConfig(confirm=1, window=1, rearm=1)  # Algorithm 1: every <aci> run preempts on its first frame
 
 
 @dataclass(frozen=True)
@@ -137,16 +137,18 @@ class MetricConfig:
 
 def preemptions(aci: np.ndarray, gate: GateConfig = RUNTIME_GATE) -> np.ndarray:
     """Per frame of a verdict stream (``aci``: the verdict was ``<aci>``): 1 where the runtime preempts on an
-    ``<aci>``, 2 where it holds that preemption (the ``<aci>`` run goes on; the scheduler's ``rearm_ticks`` limit on
-    holding is not modelled), else 0."""
+    ``<aci>``, 2 where it holds that preemption (the ``<aci>`` run goes on: it ends after the gate's ``rearm`` ticks
+    without ``<aci>``; the scheduler's ``rearm_ticks`` limit on holding is not modelled), else 0."""
     state = np.zeros(len(aci), dtype=int)
     g = AciGate(gate)
     held = False
     for f, a in enumerate(np.asarray(aci, dtype=bool)):
         confirmed = g.tick(bool(a))
-        if not a:
+        if g.quiet:
             held = False
-        elif held:
+        if not a:
+            continue
+        if held:
             state[f] = 2
         elif confirmed:
             state[f] = 1
