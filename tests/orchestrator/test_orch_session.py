@@ -48,11 +48,11 @@ def stack(cerebellum_options: dict[str, str] | None = None, critic: WorldCritic 
         yield Stack(brain, critic, cerebellum, {"brain": b, "critic": c, "cerebellum": ce})
 
 
-def config(st: Stack, home: Path, *, n_stag: int = 180, deadlines: Deadlines | None = None,
-           **session: float) -> OrchestratorConfig:
+def config(st: Stack, home: Path, *, n_stag: int = 180, settle_ticks: int = SchedulerConfig.settle_ticks,
+           deadlines: Deadlines | None = None, **session: float) -> OrchestratorConfig:
     return OrchestratorConfig(
         endpoints=st.endpoints(), deadlines=deadlines or Deadlines(plan=2.0, act=2.0, evaluate=1.0),
-        scheduler=SchedulerConfig(n_stag=n_stag),
+        scheduler=SchedulerConfig(n_stag=n_stag, settle_ticks=settle_ticks),
         session=SessionConfig(**{"time_limit_s": 20.0, "critic_hz": 200.0, "backoff_initial_s": 0.05,
                                  "backoff_max_s": 0.2, **session}),  # type: ignore[arg-type]
         home=home, reports=False)
@@ -179,7 +179,8 @@ def test_late_chunk_of_an_old_epoch_is_discarded(tmp_path: Path) -> None:
     async def main() -> None:
         with stack({"first_delay": "0.4"}) as st:
             st.critic.done.set()  # every verdict completes the subtask: replans while the slow chunk is out
-            async with running(config(st, tmp_path), "late1") as (orch, bot):
+            # no settling: the replan must come while the slow chunk is out, whatever the machine's load
+            async with running(config(st, tmp_path, settle_ticks=0), "late1") as (orch, bot):
                 tid = await orch.start_task(TaskRequest(instruction=VOCAB.instruction, robot="late1"))
                 await until(lambda: metric("trisystem_chunks_discarded_total", robot="late1",
                                            reason="stale_epoch") >= 1, what="a discarded chunk")
