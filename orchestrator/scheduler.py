@@ -26,8 +26,8 @@ Algorithm 1 to the letter):
   re-arms a completion; ``aci_rearm`` (5 by default; 1 re-arms on the first) ticks in a row without ``<aci>`` re-arm
   an accident; a Brain answer naming another subtask re-arms both. Why: a learned Critic keeps a wrong verdict for a
   while, and to the letter that is one preemption (a flush and a Brain call) per tick; its ``<aci>`` runs flicker
-  (``<aci>``, a progress tick, ``<aci>``), and re-armed by the one progress tick they fired every 3 ticks. Held
-  ``<aci>`` ticks count toward t_stag (no progress seen).
+  (``<aci>``, a progress tick, ``<aci>``), and when one progress tick re-armed the trigger it fired every 3 ticks.
+  Held ``<aci>`` ticks count toward t_stag (no progress seen).
 - ``SchedulerConfig.aci_confirm`` of ``aci_window`` (``trisystem.aci_gate``, 2 of 5 by default): l.8 fires on an
   ``<aci>`` once that many of the last ``aci_window`` critic ticks since the last trigger said ``<aci>``; an
   unconfirmed ``<aci>`` tick counts toward t_stag like a held one. Why: many of a learned Critic's false ``<aci>``
