@@ -31,6 +31,20 @@ log = logging.getLogger("trisystem.orchestrator")
 HTTPS_ENV = {"cert": "TRISYSTEM_HTTPS_CERT", "key": "TRISYSTEM_HTTPS_KEY"}
 
 
+# The integer settings of Algorithm 1's extensions (SchedulerConfig fields), each an option of the same name.
+EXTENSIONS = {
+    "rearm_ticks": "ticks a fired trigger is held while its condition persists (0: fire on every tick, as Algorithm 1 "
+                   "does)",
+    "aci_confirm": "<aci> ticks among the last --aci-window before the accident trigger fires (1: on the first, as "
+                   "Algorithm 1 does)",
+    "aci_window": "critic ticks over which --aci-confirm counts",
+    "aci_rearm": "critic ticks in a row without <aci> that re-arm an accident trigger held by --rearm-ticks (1: the "
+                 "first such tick)",
+    "settle_ticks": "critic ticks after each Brain answer on which a completion does not fire yet (0: from the first, "
+                    "as Algorithm 1 does)",
+}
+
+
 def register(parser: argparse.ArgumentParser, name: str) -> None:
     """Arguments of ``trisystem orchestrator``."""
     parser.add_argument("--host", default="127.0.0.1", help="address both servers bind (default loopback)")
@@ -48,20 +62,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--critic", default=defaults.address(defaults.CRITIC_PORT), help="Critic server address")
     parser.add_argument("--tau-succ", type=float, default=TAU_SUCC, help="completion threshold on V_t")
     parser.add_argument("--n-stag", type=int, default=N_STAG, help="stagnation limit, critic ticks")
-    parser.add_argument("--rearm-ticks", type=int, default=SchedulerConfig.rearm_ticks,
-                        help="ticks a fired trigger is held while its condition persists (0: fire on every tick, as "
-                        "Algorithm 1 does)")
-    parser.add_argument("--aci-confirm", type=int, default=SchedulerConfig.aci_confirm,
-                        help="<aci> ticks among the last --aci-window before the accident trigger fires (1: on the "
-                        "first, as Algorithm 1 does)")
-    parser.add_argument("--aci-window", type=int, default=SchedulerConfig.aci_window,
-                        help="critic ticks over which --aci-confirm counts")
-    parser.add_argument("--aci-rearm", type=int, default=SchedulerConfig.aci_rearm,
-                        help="critic ticks in a row without <aci> that re-arm an accident trigger held by "
-                        "--rearm-ticks (1: the first such tick)")
-    parser.add_argument("--settle-ticks", type=int, default=SchedulerConfig.settle_ticks,
-                        help="critic ticks after each Brain answer on which a completion does not fire yet (0: from "
-                        "the first, as Algorithm 1 does)")
+    for name, help_text in EXTENSIONS.items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(SchedulerConfig, name),
+                            help=help_text)
     parser.add_argument("--thresholds", type=Path, default=None,
                         help='JSON {"tau_succ": {subtask: value}, "n_stag": {subtask: ticks}} (e.g. a calibration)')
     parser.add_argument("--time-limit", type=float, default=SessionConfig.time_limit_s,
@@ -126,9 +129,7 @@ def config_from_args(args: argparse.Namespace) -> OrchestratorConfig:
         endpoints=Endpoints(brain=args.brain, cerebellum=args.cerebellum, critic=args.critic),
         deadlines=Deadlines(plan=args.plan_deadline, act=args.act_deadline, evaluate=args.evaluate_deadline),
         scheduler=SchedulerConfig(tau_succ=args.tau_succ, n_stag=args.n_stag, tau_succ_by_subtask=tau_by,
-                                  n_stag_by_subtask=n_by, rearm_ticks=args.rearm_ticks,
-                                  aci_confirm=args.aci_confirm, aci_window=args.aci_window,
-                                  aci_rearm=args.aci_rearm, settle_ticks=args.settle_ticks),
+                                  n_stag_by_subtask=n_by, **{name: getattr(args, name) for name in EXTENSIONS}),
         session=SessionConfig(time_limit_s=args.time_limit, critic_hz=args.critic_hz, low_water=args.low_water,
                               horizon=args.horizon, critic_every=args.critic_every, charge=args.charge,
                               end_after_success_s=args.end_after_success),
