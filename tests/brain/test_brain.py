@@ -12,7 +12,7 @@ import pytest
 
 from services.brain.backend import BACKENDS
 from services.brain.learned import model as M
-from services.brain.learned.data import build_samples, episode_moments, runs
+from services.brain.learned.data import attempts, build_samples, episode_moments, runs
 from services.brain.learned.decoding import DecodeConfig, plan
 from services.common.backend import NoAnswer, load_backend
 from services.common.learned.tiles import episode_tiles
@@ -54,6 +54,21 @@ def test_decision_moments_follow_the_segments(recorded: Path) -> None:
             assert m.memory.endswith(" completed")
         if m.kind == "stagnation":
             assert m.memory == VOCAB.memory_stagnation
+
+
+def test_an_accident_followed_by_a_retry_is_a_moment_of_its_own() -> None:
+    """A missed grasp and its retry carry the same label: the accident's end still splits them, so the Brain learns
+    that "accident happened" can mean "try it again", not only "right the fallen cup"."""
+    bowl, cup = VOCAB.subtasks[1].text, VOCAB.subtasks[2].text
+    labels = [bowl] * 30 + [cup] * 20
+    anomaly = np.zeros(50, bool)
+    anomaly[:12] = True  # the first bowl attempt ended in an accident at frame 12, then the bowl again
+    assert runs(labels, VOCAB.terminal) == [(0, 30, bowl), (30, 50, cup)]
+    assert attempts(labels, anomaly, VOCAB.terminal, window=2) == [(0, 12, bowl, True), (12, 30, bowl, False),
+                                                                   (30, 50, cup, False)]
+    anomaly[:] = False
+    anomaly[20:29] = True  # an accident ending a frame before the labels' boundary: that boundary is its moment
+    assert attempts(labels, anomaly, VOCAB.terminal, window=2) == [(0, 30, bowl, True), (30, 50, cup, False)]
 
 
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import pytest
 
+from services.cerebellum.flow.backend import committed_checkpoint
 from trisystem import cli
 
 pytestmark = pytest.mark.slow
-MODELS = Path(__file__).resolve().parents[2] / "models" / "cerebellum"
 
 
 def test_one_held_out_ordered_episode_with_flow(tmp_path: Path) -> None:
-    checkpoint = next((MODELS / n for n in ("flow", "flow-dev") if (MODELS / n / "flow.json").exists()), None)
-    assert checkpoint is not None, f"no flow checkpoint committed under {MODELS}"
+    checkpoint = committed_checkpoint()
+    assert checkpoint is not None, "no flow checkpoint committed under models/cerebellum"
     out = tmp_path / "eval.json"
     assert cli.main(["cerebellum", "eval", "--checkpoint", str(checkpoint), "--option", "noise_scale=0",
                      "--scenario", "ordered", "--episodes", "1", "--seed-start", "2100", "--time-limit", "90",

@@ -1,7 +1,9 @@
 """The Brain's samples: the moments the runtime asks it, read off annotated episodes (``subtask_auto`` by default).
 
-The labels' runs are the subtask segments. At each moment the sample is the frame, the memory m the runtime would
-send and the subtask that follows:
+The labels' runs are the subtask segments, split where an attempt the twin flagged as an accident ends and the same
+subtask is tried again (``attempts``: the retry has the accident's label, so the run alone hides the accident; most
+accidents of the paper set are retries: a missed grasp, a drop). At each moment the sample is the frame, the memory
+m the runtime would send and the subtask that follows:
 
 - ``start``: the first frames, m = None, the first segment's subtask;
 - ``completed``: around each segment's end, m = "g completed", the next segment's subtask (the terminal string
@@ -52,6 +54,22 @@ def runs(labels: Sequence[str], terminal: str) -> list[tuple[int, int, str]]:
     return out
 
 
+def attempts(labels: Sequence[str], anomaly: np.ndarray, terminal: str,
+             window: int) -> list[tuple[int, int, str, bool]]:
+    """(start, end, label, ended in an accident) of each attempt: the label's runs, each split at the end of an
+    accident inside it. A split that would leave a piece of ``window`` frames or fewer is not made: there the
+    labels' boundary, not the twin's, is the moment (automatic labels rarely end exactly where the twin's attempt
+    did), and it counts as the accident's when the accident's frames reach within ``window`` of it."""
+    flags = np.asarray(anomaly, dtype=bool)
+    ends = np.flatnonzero(flags[:-1] & ~flags[1:]) + 1  # first frame after an accident's attempt
+    out = []
+    for s, e, g in runs(labels, terminal):
+        cuts = [int(t) for t in ends if s + window < t < e - window]
+        out += [(a, b, g, bool(flags[max(a, b - 1 - window):b].any()))
+                for a, b in zip([s, *cuts], [*cuts, e], strict=True)]
+    return out
+
+
 def _explicit(ep: Episode, start: int, end: int, base: str) -> str | None:
     """The arm-explicit phrasing the twin recorded for the attempt in the middle of [start, end)."""
     v = vocabulary.load()
@@ -67,17 +85,16 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
     """Every sample of one episode, ``index`` in the dataset (union) it was read from: ``ep.index`` counts within
     its own part, so it would name another episode's frames."""
     v = vocabulary.load()
-    segs = runs([str(x) for x in ep.subtask(config.source)], v.terminal)
+    n, w = ep.length, config.window
+    segs = attempts([str(x) for x in ep.subtask(config.source)], ep.anomaly, v.terminal, w)
     if config.arm_explicit:
-        named = [(s, e, _explicit(ep, s, e, g)) for s, e, g in segs]
-        segs = [(s, e, g) for s, e, g in named if g is not None]
+        named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
+        segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
     if not segs:
         return []
-    n, w = ep.length, config.window
     out = [Moment(index, f, "start", "", segs[0][2]) for f in range(0, min(n, w + 1))]
-    for k, (s, e, g) in enumerate(segs):
+    for k, (s, e, g, accident) in enumerate(segs):
         nxt = segs[k + 1][2] if k + 1 < len(segs) else v.terminal
-        accident = bool(ep.anomaly[e - 1])
         kind, memory = ("accident", v.memory_accident) if accident else ("completed", v.completed(g))
         out += [Moment(index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
         inner = np.arange(s + w, e - w)

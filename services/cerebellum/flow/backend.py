@@ -23,12 +23,18 @@ from trisystem.observation import RobotObservation
 
 MODELS = Path(__file__).resolve().parents[3] / "models" / "cerebellum"
 DEFAULT_CHECKPOINT = MODELS / "flow"
+DEV_CHECKPOINT = MODELS / "flow-dev"  # the best committed checkpoint while the goals are not met
 # A state this many training standard deviations from the training mean is no robot pose the policy has seen; its
 # normalized value would also push the network out of float32 range (a NaN chunk). The deviation is counted in
 # units of at least STATE_UNIT_FLOOR (rad): a joint that barely moved in training (a gripper held shut) has a tiny
 # standard deviation, and a pose 0.1 rad off it is still a pose.
 MAX_STATE_DEVIATIONS = 1000.0
 STATE_UNIT_FLOOR = 0.01
+
+
+def committed_checkpoint() -> Path | None:
+    """The checkpoint the project ships: ``flow`` (the default of the stack) if there is one, else ``flow-dev``."""
+    return next((p for p in (DEFAULT_CHECKPOINT, DEV_CHECKPOINT) if (p / "flow.json").exists()), None)
 
 
 @dataclass(frozen=True)

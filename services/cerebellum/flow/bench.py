@@ -1,7 +1,7 @@
 """Benchmark of the flow Cerebellum: ``Act`` latency on one thread at the shipped K (raw 224² frames in, tiling
 and normalization included), and what batching concurrent requests gains (time per request at batch 1, 2, 4, 8).
-It times the committed checkpoint when there is one, else a freshly built policy of the default recipe (latency
-does not depend on the weights' values). ``run() -> dict``."""
+It times the committed checkpoint (``flow``, else ``flow-dev``), else a freshly built policy of the default recipe
+(latency depends on the recipe's sizes, not on the weights' values). ``run() -> dict``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cerebellum.backend import ActInput
-from services.cerebellum.flow.backend import DEFAULT_CHECKPOINT, FlowCerebellum
+from services.cerebellum.flow.backend import FlowCerebellum, committed_checkpoint
 from services.cerebellum.flow.config import get_config
 from services.cerebellum.flow.model import FlowPolicy
 from services.cerebellum.flow.policy import Policy
@@ -36,9 +36,9 @@ def _fresh_checkpoint(out: Path) -> None:
 def run(calls: int = 200) -> dict[str, object]:
     """Latency and batching figures; prints and returns them."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = DEFAULT_CHECKPOINT
-        if not (path / "flow.json").exists():
-            path = Path(tmp) / "fresh"
+        committed = committed_checkpoint()
+        path = committed or Path(tmp) / "fresh"
+        if committed is None:
             _fresh_checkpoint(path)
         backend = FlowCerebellum({"checkpoint": str(path)})
         backend.load()
@@ -55,7 +55,7 @@ def run(calls: int = 200) -> dict[str, object]:
                 t = latency([lambda items=items: backend.act_batch(items) for _ in range(max(10, calls // (2 * b)))])
                 batching[str(b)] = {"per_request_ms": t["mean_ms"] / b, "batch_ms": t["mean_ms"]}
     base = batching["1"]["per_request_ms"]
-    result = {"checkpoint": str(path) if path == DEFAULT_CHECKPOINT else "untrained, default recipe",
+    result = {"checkpoint": str(path) if committed else "untrained, default recipe",
               "horizon": h, "steps": backend.steps, "act": single, "batching": batching,
               "batching_gain_at_8": base / batching["8"]["per_request_ms"],
               "goals": {k: single[k] <= v for k, v in GOALS.items()}}
