@@ -64,6 +64,16 @@ class Episode:
         """Ground-truth per-frame anomaly flags."""
         return self.columns["anomaly_gt"]
 
+    def accident_ends(self) -> np.ndarray:
+        """The first frame after each attempt that ended in an accident: the twin's attempt records (metadata
+        ``segments/end`` whose ``segments/outcome`` is "anomaly") where the recording has them, since two accidents in
+        a row (a push, then a failed righting) are one run of anomaly flags; else the ends of the flags' runs."""
+        ends, outcomes = self.meta.get("segments/end"), self.meta.get("segments/outcome")
+        if ends and outcomes:
+            return np.array([int(e) for e, o in zip(ends, outcomes, strict=True) if o == "anomaly"], dtype=np.int64)
+        flags = np.asarray(self.anomaly, dtype=bool)
+        return np.flatnonzero(np.diff(flags.astype(np.int8), append=0) < 0) + 1
+
     @property
     def fault(self) -> np.ndarray:
         """Ground-truth per-frame fault kinds ("" where none)."""

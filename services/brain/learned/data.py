@@ -8,8 +8,9 @@ m the runtime would send and the subtask that follows:
 - ``start``: the first frames, m = None, the first segment's subtask;
 - ``completed``: around each segment's end, m = "g completed", the next segment's subtask (the terminal string
   after the last one);
-- ``accident``: around the end of a segment the twin flagged as an accident (``anomaly_gt``), m = "accident
-  happened", the next segment's subtask: a retry, or righting the cup when the accident knocked it over;
+- ``accident``: around the end of a segment that the twin recorded ending in an accident
+  (``Episode.accident_ends``), m = "accident happened", the next segment's subtask: a retry, or righting the cup
+  when the accident knocked it over;
 - ``stagnation``: frames inside a segment, m = "stagnation timeout", the segment's own subtask (after the reset the
   work is still to do).
 
@@ -54,19 +55,20 @@ def runs(labels: Sequence[str], terminal: str) -> list[tuple[int, int, str]]:
     return out
 
 
-def attempts(labels: Sequence[str], anomaly: np.ndarray, terminal: str,
-             window: int) -> list[tuple[int, int, str, bool]]:
-    """(start, end, label, ended in an accident) of each attempt: the label's runs, each split at the end of an
-    accident inside it. A split that would leave a piece of ``window`` frames or fewer is not made: there the
-    labels' boundary, not the twin's, is the moment (automatic labels rarely end exactly where the twin's attempt
-    did), and it counts as the accident's when the accident's frames reach within ``window`` of it."""
-    flags = np.asarray(anomaly, dtype=bool)
-    ends = np.flatnonzero(flags[:-1] & ~flags[1:]) + 1  # first frame after an accident's attempt
+def attempts(labels: Sequence[str], accident_ends: Sequence[int], terminal: str, window: int,
+             min_attempt: int) -> list[tuple[int, int, str, bool]]:
+    """(start, end, label, ended in an accident) of each attempt: the label's runs, each split at an accident's end
+    (``accident_ends``: the first frame after each attempt that ended in one) inside it. Automatic labels rarely end
+    exactly where the twin's attempt did, so a split is made only where a whole attempt follows (``min_attempt``
+    frames or more) and the piece before is longer than ``window``; otherwise the labels' boundary is the
+    accident's moment. An attempt ended in an accident when one ended within ``min_attempt`` frames before its end
+    or ``window`` frames after it."""
+    ends = np.asarray(accident_ends, dtype=np.int64)
     out = []
     for s, e, g in runs(labels, terminal):
-        cuts = [int(t) for t in ends if s + window < t < e - window]
-        out += [(a, b, g, bool(flags[max(a, b - 1 - window):b].any()))
-                for a, b in zip([s, *cuts], [*cuts, e], strict=True)]
+        cuts = [int(t) for t in ends if s + window < t <= e - min_attempt]
+        for a, b in zip([s, *cuts], [*cuts, e], strict=True):
+            out.append((a, b, g, bool(((ends > max(a + window, b - min_attempt)) & (ends <= b + window)).any())))
     return out
 
 
@@ -86,7 +88,8 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
     its own part, so it would name another episode's frames."""
     v = vocabulary.load()
     n, w = ep.length, config.window
-    segs = attempts([str(x) for x in ep.subtask(config.source)], ep.anomaly, v.terminal, w)
+    segs = attempts([str(x) for x in ep.subtask(config.source)], ep.accident_ends(), v.terminal, w,
+                    config.min_attempt)
     if config.arm_explicit:
         named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
