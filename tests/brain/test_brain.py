@@ -3,7 +3,6 @@ privileged truth."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -64,36 +63,29 @@ def test_an_accident_followed_by_a_retry_is_a_moment_of_its_own() -> None:
     labels = [bowl] * 30 + [cup] * 20
     assert runs(labels, VOCAB.terminal) == [(0, 30, bowl), (30, 50, cup)]
     # the first bowl attempt ended in an accident at frame 12, then the bowl again
-    assert attempts(labels, [12], VOCAB.terminal, window=2, min_attempt=10) == [
+    assert attempts(labels, [12], VOCAB.terminal, window=2) == [
         (0, 12, bowl, True), (12, 30, bowl, False), (30, 50, cup, False)]
     # an accident ending a frame before the labels' boundary, or a frame after it: that boundary is its moment
     for end in (29, 31):
-        assert attempts(labels, [end], VOCAB.terminal, window=2, min_attempt=10) == [
-            (0, 30, bowl, True), (30, 50, cup, False)]
+        assert attempts(labels, [end], VOCAB.terminal, window=2) == [(0, 30, bowl, True), (30, 50, cup, False)]
 
 
-def test_labels_that_outlast_an_accident_are_no_retry() -> None:
-    """Automatic labels name the next subtask a few frames after the twin's accident ended (3-37 on the paper
-    set). That lag is no retry: the accident's moment is the labels' boundary, answered by the next subtask, not
-    "bowl completed" followed by a retry of a few frames."""
-    bowl, cup = VOCAB.subtasks[1].text, VOCAB.subtasks[2].text
-    labels = [bowl] * 30 + [cup] * 20
-    assert attempts(labels, [20], VOCAB.terminal, window=2, min_attempt=15) == [
-        (0, 30, bowl, True), (30, 50, cup, False)]
-    assert attempts(labels, [20], VOCAB.terminal, window=2, min_attempt=10) == [
-        (0, 20, bowl, True), (20, 30, bowl, False), (30, 50, cup, False)]
-
-
-def test_accidents_in_a_row_end_where_the_twin_recorded_them() -> None:
-    """A push, then a failed righting: the twin's anomaly flags are one run over both attempts, its attempt records
-    end each, so the first accident's moment is not lost in the run."""
-    anomaly = np.zeros(60, bool)
-    anomaly[0:40] = True
-    ep = Episode(dataset=None, index=0, columns={"anomaly_gt": anomaly},  # type: ignore[arg-type]
-                 meta={"length": 60, "segments/end": [20, 40, 60],
-                       "segments/outcome": ["anomaly", "anomaly", "completed"]})
-    assert ep.accident_ends().tolist() == [20, 40]
-    assert dataclasses.replace(ep, meta={"length": 60}).accident_ends().tolist() == [40]  # no records: the flags'
+def test_automatic_labels_that_outlast_an_accident_make_no_retry() -> None:
+    """On automatic labels the twin's accidents are aligned with the labels' boundaries first. The labels here name
+    the small bowl 10 frames after the twin's large-bowl attempt ended in an accident: read as recorded, that is a
+    retry of the large bowl 10 frames long, answered "large bowl completed" -> small bowl."""
+    large, small = VOCAB.subtasks[0].text, VOCAB.subtasks[1].text
+    auto = np.array([large] * 60 + [small] * 80, dtype=object)
+    anomaly = np.zeros(140, bool)
+    anomaly[:50] = True
+    ep = Episode(dataset=None, index=0, columns={"anomaly_gt": anomaly, "subtask_auto": auto},  # type: ignore[arg-type]
+                 meta={"length": 140, "segments/start": [0, 50], "segments/end": [50, 140],
+                       "segments/outcome": ["anomaly", "completed"]})
+    moments = episode_moments(ep, 0, M.BrainTrainConfig(source="auto", window=2), np.random.default_rng(0))
+    assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70} == {("accident", small)}
+    unaligned = M.BrainTrainConfig(source="auto", window=2, align_tolerance=0)
+    moments = episode_moments(ep, 0, unaligned, np.random.default_rng(0))
+    assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70} >= {("accident", large), ("completed", small)}
 
 
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from services.critic.learned.labels import (
     segment_values,
     target_value,
 )
+from trisystem.dataset.alignment import align_flags
 from trisystem.progress import bin_to_value, value_to_bin
 
 
@@ -128,3 +129,16 @@ def test_other_subtask_values_count_to_the_next_completion():
     assert np.isnan(v[10:20]).all()
     with pytest.raises(ValueError, match="L_max"):
         other_subtask_values(segs, done, "B", 45, lmax=0.0)
+
+
+def test_automatic_labels_that_lag_an_accident_leave_no_false_completion():
+    """The twin flags its small-bowl attempt 0-20 (a push); automatic labels name righting the cup from frame 28.
+    As recorded, frames 20-28 are a clean small-bowl segment of 8 frames, its last one a completion to learn; with
+    the flags aligned to the labels (what ``data.episode_segments`` does for non-gt sources) it is one accident."""
+    labels = ["pick and place the small bowl"] * 28 + ["right the fallen cup"] * 40
+    flags = np.zeros(68, bool)
+    flags[:20] = True
+    assert [(s.start, s.end, s.anomalous) for s in find_segments(labels, flags)] == [
+        (0, 20, True), (20, 28, False), (28, 68, False)]
+    aligned = align_flags(labels, flags, LabelConfig().align_tolerance)
+    assert [(s.start, s.end, s.anomalous) for s in find_segments(labels, aligned)] == [(0, 28, True), (28, 68, False)]

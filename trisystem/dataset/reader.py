@@ -17,6 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from trisystem.dataset import recording
+from trisystem.dataset.alignment import flag_runs
 from trisystem.dataset.columns import (
     CODEBASE_VERSION,
     GT_SOURCE,
@@ -64,15 +65,16 @@ class Episode:
         """Ground-truth per-frame anomaly flags."""
         return self.columns["anomaly_gt"]
 
-    def accident_ends(self) -> np.ndarray:
-        """The first frame after each attempt that ended in an accident: the twin's attempt records (metadata
-        ``segments/end`` whose ``segments/outcome`` is "anomaly") where the recording has them, since two accidents in
-        a row (a push, then a failed righting) are one run of anomaly flags; else the ends of the flags' runs."""
-        ends, outcomes = self.meta.get("segments/end"), self.meta.get("segments/outcome")
-        if ends and outcomes:
-            return np.array([int(e) for e, o in zip(ends, outcomes, strict=True) if o == "anomaly"], dtype=np.int64)
-        flags = np.asarray(self.anomaly, dtype=bool)
-        return np.flatnonzero(np.diff(flags.astype(np.int8), append=0) < 0) + 1
+    def accidents(self) -> list[tuple[int, int]]:
+        """[start, end) of each attempt that ended in an accident: the twin's attempt records (metadata
+        ``segments/start``, ``segments/end`` whose ``segments/outcome`` is "anomaly") where the recording has them,
+        since two accidents in a row (a push, then a failed righting) are one run of anomaly flags; else the flags'
+        runs."""
+        starts, ends = self.meta.get("segments/start"), self.meta.get("segments/end")
+        outcomes = self.meta.get("segments/outcome")
+        if starts and ends and outcomes:
+            return [(int(s), int(e)) for s, e, o in zip(starts, ends, outcomes, strict=True) if o == "anomaly"]
+        return flag_runs(self.anomaly)
 
     @property
     def fault(self) -> np.ndarray:

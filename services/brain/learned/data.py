@@ -8,9 +8,9 @@ m the runtime would send and the subtask that follows:
 - ``start``: the first frames, m = None, the first segment's subtask;
 - ``completed``: around each segment's end, m = "g completed", the next segment's subtask (the terminal string
   after the last one);
-- ``accident``: around the end of a segment that the twin recorded ending in an accident
-  (``Episode.accident_ends``), m = "accident happened", the next segment's subtask: a retry, or righting the cup
-  when the accident knocked it over;
+- ``accident``: around the end of a segment that the twin recorded ending in an accident (``Episode.accidents``,
+  aligned with automatic labels by ``trisystem.dataset.alignment``), m = "accident happened", the next segment's
+  subtask: a retry, or righting the cup when the accident knocked it over;
 - ``stagnation``: frames inside a segment, m = "stagnation timeout", the segment's own subtask (after the reset the
   work is still to do).
 
@@ -29,6 +29,8 @@ import numpy as np
 from services.brain.learned.model import BrainTrainConfig
 from services.common.learned.tiles import ViewSpec, cached_tiles
 from trisystem import vocabulary
+from trisystem.dataset.alignment import align_intervals
+from trisystem.dataset.columns import GT_SOURCE
 from trisystem.dataset.reader import DatasetUnion, Episode
 
 KINDS = ("start", "completed", "accident", "stagnation")
@@ -55,20 +57,17 @@ def runs(labels: Sequence[str], terminal: str) -> list[tuple[int, int, str]]:
     return out
 
 
-def attempts(labels: Sequence[str], accident_ends: Sequence[int], terminal: str, window: int,
-             min_attempt: int) -> list[tuple[int, int, str, bool]]:
+def attempts(labels: Sequence[str], accident_ends: Sequence[int], terminal: str,
+             window: int) -> list[tuple[int, int, str, bool]]:
     """(start, end, label, ended in an accident) of each attempt: the label's runs, each split at an accident's end
-    (``accident_ends``: the first frame after each attempt that ended in one) inside it. Automatic labels rarely end
-    exactly where the twin's attempt did, so a split is made only where a whole attempt follows (``min_attempt``
-    frames or more) and the piece before is longer than ``window``; otherwise the labels' boundary is the
-    accident's moment. An attempt ended in an accident when one ended within ``min_attempt`` frames before its end
-    or ``window`` frames after it."""
+    (``accident_ends``: the first frame after each attempt that ended in one, aligned with ``labels``) more than
+    ``window`` frames inside it. An attempt ended in an accident when one ended within ``window`` frames of its end."""
     ends = np.asarray(accident_ends, dtype=np.int64)
     out = []
     for s, e, g in runs(labels, terminal):
-        cuts = [int(t) for t in ends if s + window < t <= e - min_attempt]
+        cuts = [int(t) for t in ends if s + window < t < e - window]
         for a, b in zip([s, *cuts], [*cuts, e], strict=True):
-            out.append((a, b, g, bool(((ends > max(a + window, b - min_attempt)) & (ends <= b + window)).any())))
+            out.append((a, b, g, bool((np.abs(ends - b) <= window).any())))
     return out
 
 
@@ -88,8 +87,10 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
     its own part, so it would name another episode's frames."""
     v = vocabulary.load()
     n, w = ep.length, config.window
-    segs = attempts([str(x) for x in ep.subtask(config.source)], ep.accident_ends(), v.terminal, w,
-                    config.min_attempt)
+    labels = [str(x) for x in ep.subtask(config.source)]
+    accidents = ep.accidents() if config.source == GT_SOURCE else align_intervals(labels, ep.accidents(),
+                                                                                   config.align_tolerance)
+    segs = attempts(labels, [b for _, b in accidents], v.terminal, w)
     if config.arm_explicit:
         named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
