@@ -83,9 +83,9 @@ def test_automatic_labels_that_outlast_an_accident_make_no_retry() -> None:
                        "segments/outcome": ["anomaly", "completed"]})
     moments = episode_moments(ep, 0, M.BrainTrainConfig(source="auto", window=2), np.random.default_rng(0))
     assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70} == {("accident", small)}
-    unaligned = M.BrainTrainConfig(source="auto", window=2, align_tolerance=0)
-    moments = episode_moments(ep, 0, unaligned, np.random.default_rng(0))
-    assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70} >= {("accident", large), ("completed", small)}
+    # the twin's accident end as recorded: a 10-frame retry of the large bowl, then "large bowl completed"
+    assert attempts(list(auto), [50], VOCAB.terminal, window=2) == [
+        (0, 50, large, True), (50, 60, large, False), (60, 140, small, False)]
 
 
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ from services.critic.learned.labels import (
     segment_values,
     target_value,
 )
-from trisystem.dataset.alignment import align_flags
+from trisystem.dataset.reader import Episode
 from trisystem.progress import bin_to_value, value_to_bin
 
 
@@ -134,11 +134,15 @@ def test_other_subtask_values_count_to_the_next_completion():
 def test_automatic_labels_that_lag_an_accident_leave_no_false_completion():
     """The twin flags its small-bowl attempt 0-20 (a push); automatic labels name righting the cup from frame 28.
     As recorded, frames 20-28 are a clean small-bowl segment of 8 frames, its last one a completion to learn; with
-    the flags aligned to the labels (what ``data.episode_segments`` does for non-gt sources) it is one accident."""
+    the flags aligned to the labels (``Episode.accident_flags``, which ``data.episode_segments`` reads for non-gt
+    sources) it is one accident."""
     labels = ["pick and place the small bowl"] * 28 + ["right the fallen cup"] * 40
     flags = np.zeros(68, bool)
     flags[:20] = True
     assert [(s.start, s.end, s.anomalous) for s in find_segments(labels, flags)] == [
         (0, 20, True), (20, 28, False), (28, 68, False)]
-    aligned = align_flags(labels, flags, LabelConfig().align_tolerance)
+    ep = Episode(dataset=None, index=0, meta={"length": 68},  # type: ignore[arg-type]
+                 columns={"anomaly_gt": flags, "subtask_auto": np.array(labels, dtype=object)})
+    assert (ep.accident_flags("gt") == flags).all()
+    aligned = ep.accident_flags("auto")
     assert [(s.start, s.end, s.anomalous) for s in find_segments(labels, aligned)] == [(0, 28, True), (28, 68, False)]

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from trisystem.dataset.alignment import align_flags, align_intervals, flag_runs
+from trisystem.dataset.alignment import TOLERANCE, align_intervals, flag_runs, interval_flags
 from trisystem.dataset.reader import Episode
 
 LARGE, SMALL, RIGHT = "large bowl", "small bowl", "right the cup"
@@ -20,8 +20,11 @@ def test_labels_that_lag_the_accident_take_its_edges() -> None:
     assert align_intervals(labels, [(147, 152)], tolerance=50) == [(150, 165)]
     flags = np.zeros(len(labels), bool)
     flags[147:152] = True
-    aligned = align_flags(labels, flags, tolerance=50)
-    assert flag_runs(aligned) == [(150, 165)]
+    ep = Episode(dataset=None, index=0, meta={"length": len(labels)},  # type: ignore[arg-type]
+                 columns={"anomaly_gt": flags, "subtask_auto": np.array(labels, dtype=object)})
+    assert TOLERANCE == 50 and ep.accidents("auto") == [(150, 165)] and ep.accidents("gt") == [(147, 152)]
+    assert flag_runs(ep.accident_flags("auto")) == [(150, 165)]
+    assert flag_runs(interval_flags([(2, 4), (7, 9)], 10)) == [(2, 4), (7, 9)]
 
 
 def test_an_accident_far_from_any_label_boundary_stays() -> None:

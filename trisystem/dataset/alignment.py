@@ -15,6 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+# How far an accident's edge may move: shorter than any retry the twin recorded on the paper set (67 frames or more).
+TOLERANCE = 50
+
 
 def align_intervals(labels: Sequence[str], intervals: Sequence[tuple[int, int]],
                     tolerance: int) -> list[tuple[int, int]]:
@@ -44,11 +47,9 @@ def flag_runs(flags: Sequence[bool] | np.ndarray) -> list[tuple[int, int]]:
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
-def align_flags(labels: Sequence[str], flags: Sequence[bool] | np.ndarray, tolerance: int) -> np.ndarray:
-    """``flags`` with each run moved onto ``labels``' boundaries (``align_intervals``)."""
-    if len(flags) != len(labels):
-        raise ValueError(f"{len(labels)} labels but {len(flags)} anomaly flags")
-    out = np.zeros(len(flags), dtype=bool)
-    for a, b in align_intervals(labels, flag_runs(flags), tolerance):
+def interval_flags(intervals: Sequence[tuple[int, int]], length: int) -> np.ndarray:
+    """Per-frame flags, True inside ``intervals``."""
+    out = np.zeros(length, dtype=bool)
+    for a, b in intervals:
         out[a:b] = True
     return out

@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from trisystem.dataset import recording
-from trisystem.dataset.alignment import flag_runs
+from trisystem.dataset.alignment import TOLERANCE, align_intervals, flag_runs, interval_flags
 from trisystem.dataset.columns import (
     CODEBASE_VERSION,
     GT_SOURCE,
@@ -65,16 +65,26 @@ class Episode:
         """Ground-truth per-frame anomaly flags."""
         return self.columns["anomaly_gt"]
 
-    def accidents(self) -> list[tuple[int, int]]:
+    def accidents(self, source: str = GT_SOURCE) -> list[tuple[int, int]]:
         """[start, end) of each attempt that ended in an accident: the twin's attempt records (metadata
         ``segments/start``, ``segments/end`` whose ``segments/outcome`` is "anomaly") where the recording has them,
         since two accidents in a row (a push, then a failed righting) are one run of anomaly flags; else the flags'
-        runs."""
+        runs. For labels of another ``source`` than the twin's, moved onto their boundaries (``align_intervals``)."""
         starts, ends = self.meta.get("segments/start"), self.meta.get("segments/end")
         outcomes = self.meta.get("segments/outcome")
         if starts and ends and outcomes:
-            return [(int(s), int(e)) for s, e, o in zip(starts, ends, outcomes, strict=True) if o == "anomaly"]
-        return flag_runs(self.anomaly)
+            found = [(int(s), int(e)) for s, e, o in zip(starts, ends, outcomes, strict=True) if o == "anomaly"]
+        else:
+            found = flag_runs(self.anomaly)
+        if source == GT_SOURCE:
+            return found
+        return align_intervals([str(x) for x in self.subtask(source)], found, TOLERANCE)
+
+    def accident_flags(self, source: str = GT_SOURCE) -> np.ndarray:
+        """Per-frame anomaly flags that go with ``source``'s labels: the twin's as recorded, else ``accidents``'."""
+        if source == GT_SOURCE:
+            return np.asarray(self.anomaly, dtype=bool)
+        return interval_flags(self.accidents(source), self.length)
 
     @property
     def fault(self) -> np.ndarray:

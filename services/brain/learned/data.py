@@ -8,7 +8,7 @@ m the runtime would send and the subtask that follows:
 - ``start``: the first frames, m = None, the first segment's subtask;
 - ``completed``: around each segment's end, m = "g completed", the next segment's subtask (the terminal string
   after the last one);
-- ``accident``: around the end of a segment that the twin recorded ending in an accident (``Episode.accidents``,
+- ``accident``: around the end of a segment that the twin recorded ending in an accident (``Episode.accidents``:
   aligned with automatic labels by ``trisystem.dataset.alignment``), m = "accident happened", the next segment's
   subtask: a retry, or righting the cup when the accident knocked it over;
 - ``stagnation``: frames inside a segment, m = "stagnation timeout", the segment's own subtask (after the reset the
@@ -29,8 +29,6 @@ import numpy as np
 from services.brain.learned.model import BrainTrainConfig
 from services.common.learned.tiles import ViewSpec, cached_tiles
 from trisystem import vocabulary
-from trisystem.dataset.alignment import align_intervals
-from trisystem.dataset.columns import GT_SOURCE
 from trisystem.dataset.reader import DatasetUnion, Episode
 
 KINDS = ("start", "completed", "accident", "stagnation")
@@ -88,9 +86,7 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
     v = vocabulary.load()
     n, w = ep.length, config.window
     labels = [str(x) for x in ep.subtask(config.source)]
-    accidents = ep.accidents() if config.source == GT_SOURCE else align_intervals(labels, ep.accidents(),
-                                                                                   config.align_tolerance)
-    segs = attempts(labels, [b for _, b in accidents], v.terminal, w)
+    segs = attempts(labels, [b for _, b in ep.accidents(config.source)], v.terminal, w)
     if config.arm_explicit:
         named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]

@@ -55,9 +55,6 @@ class BrainTrainConfig(OptimConfig):
     source: str = "auto"  # subtask labels: "auto" (the annotation pipeline, the paper's) or "gt" (twin truth)
     arm_explicit: bool = False  # answers (and memories) in the arm-explicit phrasing
     window: int = 4  # frames on each side of a decision moment that are samples too
-    # how far the twin's accidents may move onto automatic labels' boundaries (trisystem.dataset.alignment):
-    # shorter than any retry the twin recorded on the paper set (67 frames or more)
-    align_tolerance: int = 50
     stagnation_per_segment: int = 4  # "stagnation timeout" samples drawn inside each segment
     # Moments that only the image decides (a cup down after a completion, what is left after righting it) are a
     # few % of the samples: each (kind, target) group is repeated towards the median group's size, at most this

@@ -25,7 +25,6 @@ from services.critic.learned.labels import (
     segment_labels,
 )
 from trisystem import vocabulary
-from trisystem.dataset.alignment import align_flags
 from trisystem.dataset.columns import ACCIDENT_FAULTS
 from trisystem.dataset.reader import DatasetUnion
 from trisystem.progress import ANOMALY_TOKEN, value_to_bin
@@ -54,16 +53,16 @@ def episode_segments(ds: DatasetUnion, source: str = "gt", config: LabelConfig =
 
     With ``source="gt"`` the twin's recorded attempt starts (episode metadata ``segments/start``) also cut segments;
     other sources are segmented from their columns alone (the recorded attempts are ground truth), with the twin's
-    anomaly flags moved onto their boundaries (``align_flags``: on the paper set's automatic labels that leaves 23
-    segments shorter than 40 frames of 1340, where the flags as recorded leave 224 of 1535)."""
+    accidents moved onto their boundaries (``Episode.accident_flags``: on the paper set's automatic labels that leaves
+    25 segments shorter than 40 frames of 1342, where the flags as recorded leave 224 of 1535)."""
     terminal = vocabulary.load().terminal
     out = {}
     for i in range(ds.num_episodes) if episodes is None else episodes:
         ep = ds.episode(i)
         subtasks = ["" if s == terminal else str(s) for s in ep.subtask(source)]
         starts = ep.meta.get("segments/start") or [] if source == "gt" else []
-        flags = ep.anomaly if source == "gt" else align_flags(subtasks, ep.anomaly, config.align_tolerance)
-        out[i] = find_segments(subtasks, flags, episode=i, config=config, boundaries=[int(s) for s in starts],
+        out[i] = find_segments(subtasks, ep.accident_flags(source), episode=i, config=config,
+                               boundaries=[int(s) for s in starts],
                                accidents=accident_frames(ep.fault, ep.meta.get("push_frame")))
     return out
 

@@ -49,13 +49,11 @@ from trisystem.progress import ANOMALY_TOKEN, BINS, bin_to_value, value_to_bin
 
 @dataclass(frozen=True)
 class LabelConfig:
-    """How labels are made: the ``<aci>`` window, the L_max percentile, the number of bins, and how far the twin's
-    anomaly flags may move onto automatic labels' boundaries (``trisystem.dataset.alignment``)."""
+    """How labels are made: the ``<aci>`` window, the L_max percentile and the number of bins."""
 
     aci_window: int = 20
     percentile: float = 90.0
     bins: int = BINS
-    align_tolerance: int = 50  # shorter than any retry the twin recorded on the paper set (67 frames or more)
 
     def __post_init__(self) -> None:
         if self.aci_window < 1:
