@@ -33,7 +33,7 @@ def test_scores_the_subtasks_the_twin_saw_done(tmp_path: Path) -> None:
     assert t["subtask_success"] == 2 / 3 and t["per_subtask"][G[1]]["rate"] == 0.0
     assert t["per_subtask"][G[2]]["attempted"] == 0 and t["per_subtask"][G[2]]["rate"] is None
     m = o.measures  # the switch to the cup's subtask is explained by the fall, the first by the large bowl's goal
-    assert m["ended"] == "time limit" and not m["false_completion"] and m["oscillations"] == 0
+    assert m["ended"] == "time limit" and not m["false_completion"] and m["oscillations"] == 0 == m["idle_plans"]
     assert m["brain_call_minimum"] == 1 + 4 + 1 and m["flush_after_push_ticks"] is None and m["held_empty_s"] is None
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from trisystem import vocabulary
-from trisystem.evaluation.measures import ended_by, flush_after_push, lockstep_trace, oscillations
+from trisystem.evaluation.measures import ended_by, flush_after_push, idle_plans, lockstep_trace, oscillations
 
 V = vocabulary.load()
 G = [s.text for s in V.subtasks]  # large bowl, small bowl, cup, right the fallen cup
@@ -26,6 +26,15 @@ def test_oscillations_are_switches_no_completion_or_accident_explains() -> None:
              twin([G[0], G[1], G[2]], success=True), brain(V.terminal)]
     assert oscillations(trace) == 2
     assert oscillations([brain(G[0]), brain(V.terminal)]) == 1  # a completion claimed while the twin says otherwise
+
+
+def test_idle_plans_name_a_goal_already_met_or_a_cup_that_stands() -> None:
+    trace = [twin([]), brain(G[0]), brain(G[3]),  # righting a cup while none lies fallen: 1
+             twin([G[0]]), brain(G[0]), brain(G[0]),  # the large bowl again after it was placed: 2 more
+             twin([G[0]], ["cup_a"]), brain(G[3]), twin([G[0]]), brain(G[1]),  # the fall, righted, then on: none
+             twin([G[0], G[1], G[2]], success=True), brain(V.terminal)]
+    assert idle_plans(trace) == 3
+    assert idle_plans([brain(G[0]), brain(V.terminal)]) == 0  # an early terminal answer is the claim's measure
 
 
 def test_anomaly_onset_to_flush_counts_ticks_from_the_push_frame() -> None:

@@ -126,6 +126,7 @@ def _figures(ms: list[dict[str, Any]]) -> dict[str, Any]:
             "flush_after_push_ticks": flushes,
             "stagnation_resets_per_episode": _mean([m["stagnation_resets"] for m in ms]),
             "oscillations_per_episode": _mean([m["oscillations"] for m in ms]),
+            "idle_plans_per_episode": _mean([m["idle_plans"] for m in ms]),
             "held_empty_s_per_episode": _mean([m["held_empty_s"] for m in ms]),
             "false_completions": sum(m["false_completion"] for m in ms), "ended": ended}
 

@@ -12,6 +12,9 @@ Per episode (``measures``):
 - stagnation resets; oscillations: subtask switches that neither a completion (the twin shows the previous subtask's
   goal met, or the task done before the terminal answer) nor an accident (a cup lies fallen when the recovery subtask
   is named) explains;
+- idle plans: Brain answers that leave the robot nothing to do, a subtask whose goal the twin already shows met or
+  righting a cup while none lies fallen (after a reset the same frame and memory ask again, so one such answer
+  tends to repeat until the time limit);
 - time holding with an empty buffer (simulated clock only: the lockstep session counts those ticks).
 """
 
@@ -82,6 +85,20 @@ def oscillations(trace: list[dict[str, Any]]) -> int:
     return count
 
 
+def idle_plans(trace: list[dict[str, Any]]) -> int:
+    """Brain answers naming a subtask with nothing to do (module doc); the terminal answer is the claim's measure."""
+    v = vocabulary.load()
+    twin: dict[str, Any] = {"completed": [], "fallen": []}
+    count = 0
+    for r in trace:
+        if r["type"] == "twin":
+            twin = r
+        elif r["type"] == "brain" and r.get("subtask") and r["subtask"] != v.terminal:
+            base = v.base_of(r["subtask"])
+            count += not twin["fallen"] if base.recovery else base.text in twin["completed"]
+    return count
+
+
 def measures(run_dir: Path, summary: dict[str, Any], required: list[str], success: bool) -> dict[str, Any]:
     """The per-episode figures of the module doc for the episode in ``run_dir``."""
     trace = read_trace(run_dir)
@@ -96,7 +113,7 @@ def measures(run_dir: Path, summary: dict[str, Any], required: list[str], succes
         "brain_calls": calls, "brain_calls_total": sum(calls.values()), "brain_call_minimum": minimum,
         "flush_after_push_ticks": flush_after_push(trace, hz),
         "stagnation_resets": int((summary.get("preemptions") or {}).get("stagnation", 0)),
-        "oscillations": oscillations(trace),
+        "oscillations": oscillations(trace), "idle_plans": idle_plans(trace),
         "held_empty_s": None if held is None else held / hz, "wall_s": summary.get("duration_s"),
     }
 

@@ -53,10 +53,10 @@ def markdown(doc: dict[str, Any]) -> str:
         lines.append(f"| {_label(row, doc)} (paper) | " + " | ".join(
             f"{theirs[c]}/{paper['trials']}" if c in theirs else "–" for c in cols) + " |")
     lines += ["", "Per episode, mean over the cell (anomaly to flush: median ticks from the first frame showing the "
-              "push to the `<aci>` flush; oscillations: subtask switches no completion or accident explains; hold: "
-              "seconds with an empty buffer):", "",
+              "push to the `<aci>` flush; oscillations: subtask switches no completion or accident explains; idle "
+              "plans: answers naming a goal already met or a cup that stands; hold: seconds with an empty buffer):", "",
               "| | scenario | Brain calls | by reason | ≤ 1.5× minimum | sim time (s) | anomaly→flush | stagnation "
-              "resets | oscillations | hold (s) | false completions | ended |", "|---" * 12 + "|"]
+              "resets | oscillations | idle plans | hold (s) | false completions | ended |", "|---" * 13 + "|"]
     for row in rows:
         for c in cols:
             cell = doc["cells"][row].get(c)
@@ -68,7 +68,8 @@ def markdown(doc: dict[str, Any]) -> str:
                        f"{cell.get('brain_calls_within_1.5x_minimum', '–')}/{cell['episodes']}",
                        _num(cell.get("sim_time_s_mean")), _num(cell.get("flush_after_push_ticks_median"), 0),
                        _num(cell.get("stagnation_resets_per_episode"), 2),
-                       _num(cell.get("oscillations_per_episode"), 2), _num(cell.get("held_empty_s_per_episode")),
+                       _num(cell.get("oscillations_per_episode"), 2), _num(cell.get("idle_plans_per_episode"), 2),
+                       _num(cell.get("held_empty_s_per_episode")),
                        str(cell.get("false_completions", "–")), ended]
             lines.append(f"| {_label(row, doc)} | {_label(c)} | " + " | ".join(figures) + " |")
     lines += ["", "Backends:", ""]
