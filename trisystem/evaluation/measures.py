@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from trisystem import vocabulary
-from trisystem.evaluation.triggers import audit, push_record
+from trisystem.evaluation.triggers import audit, goal_holds, push_record
 
 EVALUATOR = "the evaluator"  # how the orchestrator's reason for an evaluator's end begins (orchestrator.tally)
 
@@ -78,8 +78,7 @@ def oscillations(trace: list[dict[str, Any]]) -> int:
                 elif v.base_of(new).recovery and twin["fallen"]:
                     explained = True
                 else:
-                    base = v.base_of(previous)
-                    explained = not twin["fallen"] if base.recovery else base.text in twin["completed"]
+                    explained = goal_holds(twin, previous)
                 count += not explained
             previous = new
     return count
@@ -94,8 +93,7 @@ def idle_plans(trace: list[dict[str, Any]]) -> int:
         if r["type"] == "twin":
             twin = r
         elif r["type"] == "brain" and r.get("subtask") and r["subtask"] != v.terminal:
-            base = v.base_of(r["subtask"])
-            count += not twin["fallen"] if base.recovery else base.text in twin["completed"]
+            count += goal_holds(twin, r["subtask"])
     return count
 
 

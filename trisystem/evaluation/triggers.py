@@ -18,10 +18,15 @@ BRAIN_CALL_BUDGET = 1.5  # the goal: Brain calls within 1.5x the episode's minim
 ACCIDENT_WINDOW = (-1.0, 3.0)  # seconds of sim time from a cup's fall: an <aci> inside it answers that accident
 
 
+def goal_holds(twin: dict[str, Any], subtask: str) -> bool:
+    """Whether a twin record shows ``subtask``'s goal met: righting the cup holds while no cup lies fallen."""
+    base = vocabulary.load().base_of(subtask)
+    return not twin["fallen"] if base.recovery else base.text in twin["completed"]
+
+
 def audit(run_dir: Path, required: list[str]) -> dict[str, Any]:
     """Every trigger of a run marked true or false, the falls, the Critic's V_t timeline and the Brain-call
     minimum of the episode."""
-    v = vocabulary.load()
     trace = [json.loads(line) for line in (run_dir / "trace.jsonl").read_text().splitlines()]
     twin = [r for r in trace if r["type"] == "twin"]
     falls = [b["sim_time"] for a, b in zip([{"fallen": []}, *twin], twin, strict=False) if b["fallen"] and
@@ -31,9 +36,7 @@ def audit(run_dir: Path, required: list[str]) -> dict[str, Any]:
         t = r.get("sim_time")
         state = next((w for w in reversed(twin) if t is not None and w["sim_time"] <= t), None)
         if r["trigger"] == "completed":
-            sub = v.base_of(r["subtask"])
-            done = state is not None and (not state["fallen"] if sub.recovery else sub.text in state["completed"])
-            false = not done
+            false = state is None or not goal_holds(state, r["subtask"])
         elif r["trigger"] == "anomaly":
             false = not any(ACCIDENT_WINDOW[0] <= (t or 0.0) - f <= ACCIDENT_WINDOW[1] for f in falls)
         else:
