@@ -91,7 +91,7 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
 }
 
 stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
-  $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 8 --seed 0 --threads 2 \
+  $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 4 --seed 0 --threads 2 \
     --cache "$DATA/brain-cache"
   held_out_sets  # the Brain's: seeds 1100-1107; Left cup apart (out of distribution)
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"

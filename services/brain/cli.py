@@ -15,7 +15,8 @@ def _train(args: argparse.Namespace) -> int:
     recipe = M.get_recipe(args.recipe, **({"view_size": args.view_size} if args.view_size else {}))
     over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                               ("source", args.source), ("window", args.window),
-                              ("rare_boost", args.rare_boost)) if v is not None}
+                              ("rare_boost", args.rare_boost), ("alarms_per_segment", args.alarms_per_segment),
+                              ("lead_stride", args.lead_stride)) if v is not None}
     if args.arm_explicit:
         over["arm_explicit"] = True
     recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, **over))
@@ -65,6 +66,10 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--window", type=int, help="frames on each side of a decision moment")
     t.add_argument("--rare-boost", type=int,
                    help="repeat rare (moment kind, answer) groups towards the median group, at most this often")
+    t.add_argument("--alarms-per-segment", type=int,
+                   help='"accident happened" samples inside each clean segment, answered by it (a false <aci>)')
+    t.add_argument("--lead-stride", type=int,
+                   help="every n-th frame from the twin's end of an accident to the labels' switch (0: none)")
     t.add_argument("--epochs", type=int)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)

@@ -82,10 +82,27 @@ def test_automatic_labels_that_outlast_an_accident_make_no_retry() -> None:
                  meta={"length": 140, "segments/start": [0, 50], "segments/end": [50, 140],
                        "segments/outcome": ["anomaly", "completed"]})
     moments = episode_moments(ep, 0, M.BrainTrainConfig(source="auto", window=2), np.random.default_rng(0))
-    assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70} == {("accident", small)}
+    assert {(m.kind, m.target) for m in moments if 40 <= m.frame <= 70 and m.kind != "alarm"} == {("accident", small)}
+    # from the twin's end of the accident (frame 50) on, not only around the labels' switch (60)
+    assert {m.frame for m in moments if m.kind == "accident"} == {48, 50, 52, 54, 56, *range(58, 63)}
     # the twin's accident end as recorded: a 10-frame retry of the large bowl, then "large bowl completed"
     assert attempts(list(auto), [50], VOCAB.terminal, window=2) == [
         (0, 50, large, True), (50, 60, large, False), (60, 140, small, False)]
+
+
+def test_a_false_alarm_is_answered_by_the_running_subtask() -> None:
+    """The Critic's false <aci> asks the Brain "accident happened" in the middle of a clean attempt: the answer is
+    the subtask still running, which the scene shows undone."""
+    large, small = VOCAB.subtasks[0].text, VOCAB.subtasks[1].text
+    gt = np.array([large] * 60 + [small] * 80, dtype=object)
+    ep = Episode(dataset=None, index=0, columns={"anomaly_gt": np.zeros(140, bool), "subtask_gt": gt},  # type: ignore[arg-type]
+                 meta={"length": 140})
+    moments = episode_moments(ep, 0, M.BrainTrainConfig(source="gt", window=2, alarms_per_segment=3),
+                              np.random.default_rng(0))
+    alarms = [m for m in moments if m.kind == "alarm"]
+    assert len(alarms) == 6 and all(m.memory == VOCAB.memory_accident for m in alarms)
+    assert all(m.target == (large if 2 <= m.frame < 58 else small) for m in alarms)
+    assert all(62 <= m.frame < 138 for m in alarms if m.target == small)
 
 
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:

@@ -10,9 +10,13 @@ m the runtime would send and the subtask that follows:
   after the last one);
 - ``accident``: around the end of a segment that the twin recorded ending in an accident (``Episode.accidents``:
   aligned with automatic labels by ``trisystem.dataset.alignment``), m = "accident happened", the next segment's
-  subtask: a retry, or righting the cup when the accident knocked it over;
-- ``stagnation``: frames inside a segment, m = "stagnation timeout", the segment's own subtask (after the reset the
-  work is still to do).
+  subtask: a retry, or righting the cup when the accident knocked it over. Where the labels switch later than the
+  twin's attempt ended (automatic labels lag it by 3-37 frames), every ``lead_stride``-th frame from the twin's end
+  on is a sample too: the Critic's ``<aci>`` comes at the accident, not at the labels' switch;
+- ``stagnation``: frames of a segment up to its last ``window``, m = "stagnation timeout", the segment's own
+  subtask (after the reset the work is still to do, whatever is already done);
+- ``alarm``: frames inside a segment without an accident, m = "accident happened", the segment's own subtask: a
+  false ``<aci>`` from the Critic, where the scene shows what is left to do.
 
 ``window`` frames on each side of a boundary are samples too: the runtime's frame is never exactly the boundary
 frame. With ``arm_explicit`` the subtasks (answers and memories) are each attempt's recorded arm-explicit phrasing.
@@ -31,7 +35,7 @@ from services.common.learned.tiles import ViewSpec, cached_tiles
 from trisystem import vocabulary
 from trisystem.dataset.reader import DatasetUnion, Episode
 
-KINDS = ("start", "completed", "accident", "stagnation")
+KINDS = ("start", "completed", "accident", "stagnation", "alarm")
 
 
 @dataclass(frozen=True)
@@ -80,13 +84,21 @@ def _explicit(ep: Episode, start: int, end: int, base: str) -> str | None:
     return None
 
 
+def _lead_frames(s: int, e: int, twin_end: int, window: int, stride: int) -> range:
+    """Frames of an accident attempt [s, e) between the twin's own end of it and the aligned moment's window."""
+    return range(max(s, twin_end - window), max(s, e - window), stride)
+
+
 def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:
     """Every sample of one episode, ``index`` in the dataset (union) it was read from: ``ep.index`` counts within
     its own part, so it would name another episode's frames."""
     v = vocabulary.load()
     n, w = ep.length, config.window
     labels = [str(x) for x in ep.subtask(config.source)]
-    segs = attempts(labels, [b for _, b in ep.accidents(config.source)], v.terminal, w)
+    aligned = [b for _, b in ep.accidents(config.source)]
+    # align_intervals keeps each accident, in order: the twin's own end of the i-th aligned one
+    twin_end = dict(zip(aligned, (b for _, b in ep.accidents()), strict=True))
+    segs = attempts(labels, aligned, v.terminal, w)
     if config.arm_explicit:
         named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
@@ -97,10 +109,17 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
         nxt = segs[k + 1][2] if k + 1 < len(segs) else v.terminal
         kind, memory = ("accident", v.memory_accident) if accident else ("completed", v.completed(g))
         out += [Moment(index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
-        inner = np.arange(s + w, e - w)
-        if len(inner) and not accident:
-            for f in rng.choice(inner, size=min(config.stagnation_per_segment, len(inner)), replace=False):
-                out.append(Moment(index, int(f), "stagnation", v.memory_stagnation, g))
+        if accident:
+            ends = [b for b in aligned if abs(b - e) <= w]
+            if ends and config.lead_stride > 0:
+                lead = _lead_frames(s, e, twin_end[ends[0]], w, config.lead_stride)
+                out += [Moment(index, f, kind, memory, nxt) for f in lead]
+            continue
+        for draws, kd, m in ((config.stagnation_per_segment, "stagnation", v.memory_stagnation),
+                             (config.alarms_per_segment, "alarm", v.memory_accident)):
+            inner = np.arange(s, e - w) if kd == "stagnation" else np.arange(s + w, e - w)
+            if len(inner) and draws:
+                out += [Moment(index, int(f), kd, m, g) for f in rng.choice(inner, min(draws, len(inner)), False)]
     return out
 
 

@@ -50,12 +50,14 @@ def memories(arm_explicit: bool, task: str = "arrange_tableware") -> list[str]:
 class BrainTrainConfig(OptimConfig):
     """The toolkit's optimizer and schedule, and what the samples are made of."""
 
-    epochs: int = 8
+    epochs: int = 4
     batch_size: int = 32
     source: str = "auto"  # subtask labels: "auto" (the annotation pipeline, the paper's) or "gt" (twin truth)
     arm_explicit: bool = False  # answers (and memories) in the arm-explicit phrasing
     window: int = 4  # frames on each side of a decision moment that are samples too
     stagnation_per_segment: int = 4  # "stagnation timeout" samples drawn inside each segment
+    alarms_per_segment: int = 2  # "accident happened" samples inside a segment without one (a false <aci>)
+    lead_stride: int = 2  # every n-th frame from the twin's end of an accident to the labels' switch (0: none)
     # Moments that only the image decides (a cup down after a completion, what is left after righting it) are a
     # few % of the samples: each (kind, target) group is repeated towards the median group's size, at most this
     # many times per epoch (1: as recorded).

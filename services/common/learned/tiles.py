@@ -35,13 +35,17 @@ class ViewSpec:
         return tile_views(images, self.cameras, self.view_size, self.crops)
 
 
-def episode_tiles(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[np.ndarray]:
-    """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
+def _decoded(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[list[np.ndarray]]:
+    """The episode's frames, each camera decoded in lockstep, in ``recipe.cameras`` order."""
     missing = [c for c in recipe.cameras if c not in ds.cameras]
     if missing:
         raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
-    streams = [ds.iter_frames(index, c) for c in recipe.cameras]
-    for views in zip(*streams, strict=True):
+    yield from (list(views) for views in zip(*(ds.iter_frames(index, c) for c in recipe.cameras), strict=True))
+
+
+def episode_tiles(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[np.ndarray]:
+    """The episode's frames, each camera decoded in lockstep, cropped and tiled for the model."""
+    for views in _decoded(ds, index, recipe):
         yield recipe.tile(dict(zip(recipe.cameras, views, strict=True)))
 
 
@@ -68,9 +72,14 @@ def cached_tiles(ds: DatasetUnion, frames: Sequence[tuple[int, int]], recipe: Vi
 
             it = tqdm(it, total=len(wanted), desc="decoding episodes", unit="ep")
         for e, rows in it:
-            for f, tile in enumerate(episode_tiles(ds, e, recipe)):
+            # decoding is sequential, tiling is not: only the wanted frames are tiled (half the time), and
+            # decoding stops after the last of them
+            last = max(rows)
+            for f, views in enumerate(_decoded(ds, e, recipe)):
                 if f in rows:
-                    arr[rows[f]] = tile
+                    arr[rows[f]] = recipe.tile(dict(zip(recipe.cameras, views, strict=True)))
+                if f == last:
+                    break
         arr.flush()
         del arr
         tmp.rename(path)
