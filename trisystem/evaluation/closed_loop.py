@@ -9,7 +9,8 @@ intervals; the other figures of an episode are ``measures``'.
 
 Several robots of one stack run episodes side by side (one worker thread each). With an episodes folder, every
 finished episode's run folder moves to ``<folder>/<scenario>-<seed>/`` with its scored ``outcome.json`` written last,
-so an interrupted evaluation resumes with the episodes that have none.
+so an interrupted evaluation resumes with the episodes that have none; the kept ones are scored again from their
+traces.
 """
 
 from __future__ import annotations
@@ -144,9 +145,10 @@ def run(config: StackConfig, scenarios: Sequence[str], seeds: Sequence[int], mod
     kept: dict[tuple[str, int], EpisodeOutcome] = {}
     if episodes_dir is not None:
         for sc, s in plan:
-            path = episodes_dir / f"{sc}-{s}" / OUTCOME
-            if path.exists():
-                kept[(sc, s)] = EpisodeOutcome(**json.loads(path.read_text()))
+            folder = episodes_dir / f"{sc}-{s}"
+            if (folder / OUTCOME).exists():
+                # scored again from its trace: a measure added since the episode ran covers it too
+                kept[(sc, s)] = score(folder, json.loads((folder / "summary.json").read_text()))
     todo: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()
     for item in plan:
         if item not in kept:
