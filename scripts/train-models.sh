@@ -91,15 +91,17 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
 }
 
 stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
+  # exported under tiny-dev until the accuracy goal is met: a checkpoint in models/brain/tiny becomes the default
+  local out=${BRAIN_OUT:-models/brain/tiny-dev}
   $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 4 --seed 0 --threads 2 \
     --cache "$DATA/brain-cache"
   held_out_sets  # the Brain's: seeds 1100-1107; Left cup apart (out of distribution)
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval-left" --source gt \
     --json "$DATA/brain/eval-left-cup.json"
-  $T brain export --checkpoint "$DATA/brain/tiny" --out models/brain/tiny --manifest models/MANIFEST.json \
+  $T brain export --checkpoint "$DATA/brain/tiny" --out "$out" --manifest models/MANIFEST.json \
     --metrics "$DATA/brain/eval.json"
-  cp "$DATA/brain/eval.json" "$DATA/brain/eval.png" "$DATA/brain/eval-left-cup.json" models/brain/tiny/
+  cp "$DATA/brain/eval.json" "$DATA/brain/eval.png" "$DATA/brain/eval-left-cup.json" "$out/"
 }
 stage_takeover() {  # an experiment: recoveries from a learned policy's own states (robot_agent/twin/takeover.py)
   # The policy (the dev checkpoint unless TAKEOVER_CHECKPOINT names one) drives the start of half of the fault-free
