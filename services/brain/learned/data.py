@@ -11,8 +11,9 @@ m the runtime would send and the subtask that follows:
 - ``accident``: around the end of a segment that the twin recorded ending in an accident (``Episode.accidents``:
   aligned with automatic labels by ``trisystem.dataset.alignment``), m = "accident happened", the next segment's
   subtask: a retry, or righting the cup when the accident knocked it over. Where the labels switch later than the
-  twin's attempt ended (automatic labels lag it by 3-37 frames), every ``lead_stride``-th frame from the twin's end
-  on is a sample too: the Critic's ``<aci>`` comes at the accident, not at the labels' switch;
+  twin's attempt ended (on the paper set, 96 of 303 accidents, by up to 37 frames), every ``lead_stride``-th
+  frame from the twin's end on is a sample too: the Critic's ``<aci>`` comes at the accident, not at the labels'
+  switch;
 - ``stagnation``: frames of a segment up to its last ``window``, m = "stagnation timeout", the segment's own
   subtask (after the reset the work is still to do, whatever is already done);
 - ``alarm``: frames inside a segment without an accident, m = "accident happened", the segment's own subtask: a
@@ -115,9 +116,10 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
                 lead = _lead_frames(s, e, twin_end[ends[0]], w, config.lead_stride)
                 out += [Moment(index, f, kind, memory, nxt) for f in lead]
             continue
-        for draws, kd, m in ((config.stagnation_per_segment, "stagnation", v.memory_stagnation),
-                             (config.alarms_per_segment, "alarm", v.memory_accident)):
-            inner = np.arange(s, e - w) if kd == "stagnation" else np.arange(s + w, e - w)
+        # stagnation from the segment's first frame (the previous goal just done), alarms clear of its boundary
+        for draws, kd, m, first in ((config.stagnation_per_segment, "stagnation", v.memory_stagnation, s),
+                                    (config.alarms_per_segment, "alarm", v.memory_accident, s + w)):
+            inner = np.arange(first, e - w)
             if len(inner) and draws:
                 out += [Moment(index, int(f), kd, m, g) for f in rng.choice(inner, min(draws, len(inner)), False)]
     return out
