@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import http.client
 import json
 import os
 import random
@@ -190,7 +191,7 @@ def http_json(method: str, url: str, body: dict[str, Any] | None = None, token: 
             return e.code, json.loads(raw)
         except ValueError:
             return e.code, raw.decode(errors="replace")
-    except (urllib.error.URLError, OSError) as e:
+    except (urllib.error.URLError, OSError, http.client.HTTPException) as e:  # not HTTP there (yet)
         return 0, str(e)
 
 
@@ -205,6 +206,17 @@ def port_free(host: str, port: int) -> bool:
     return True
 
 
+def _ephemeral_low() -> int:
+    """The first port the kernel hands out to outgoing connections. A server port at or above it can be taken by
+    a client's own connection to it before the server binds: retrying a connect to a port nothing listens on, a
+    socket whose source port happens to equal it connects to itself (TCP simultaneous open) and reads back its own
+    request; a CI run failed on "BadStatusLine: GET /api/health HTTP/1.1"."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
 def free_ports(n: int, host: str = "127.0.0.1", with_metrics: int = 0) -> list[int]:
     """``n`` ports free right now; the first ``with_metrics`` also have port + 1000 free (model servers).
 
@@ -214,8 +226,11 @@ def free_ports(n: int, host: str = "127.0.0.1", with_metrics: int = 0) -> list[i
     rng = random.Random()
     out: list[int] = []
     taken: set[int] = set()
+    top = min(40000, _ephemeral_low()) - defaults.METRICS_OFFSET
+    if top < 21000:  # a kernel that hands out ports from low down: no range is safe, keep the usual one
+        top = 40000 - defaults.METRICS_OFFSET
     while len(out) < n:
-        p = rng.randrange(20000, 40000)
+        p = rng.randrange(20000, top)
         need = [p, p + defaults.METRICS_OFFSET] if len(out) < with_metrics else [p]
         if taken.isdisjoint(need) and all(port_free(host, q) for q in need):
             out.append(p)

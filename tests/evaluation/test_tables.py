@@ -44,6 +44,11 @@ def test_two_robots_share_one_stack_and_a_rerun_resumes(tmp_path: Path, monkeypa
     assert robots == {"eval-0", "eval-1"} and doc["robots"] == 2
     assert [e["seed"] for e in doc["episodes"]] == [2000, 2001]
     assert all(e["measures"]["ticks"] == 40 and e["brain_calls"] == {"start": 1} for e in doc["episodes"])
+    # an outcome written before a measure existed: the resumed report scores it again from the trace
+    older = runs / "ordered-2000" / "outcome.json"
+    stale = json.loads(older.read_text())
+    del stale["measures"]["idle_plans"]
+    older.write_text(json.dumps(stale))
     stamps = {p: p.stat().st_mtime_ns for p in runs.glob("*/outcome.json")}
     assert len(stamps) == 2
     assert cli.main([*args[:args.index("--robots")], "--robots", "1", *args[args.index("--runs"):]]) == 0
