@@ -5,7 +5,9 @@ from __future__ import annotations
 import socket
 import threading
 
-from trisystem import defaults
+import pytest
+
+from trisystem import defaults, launcher
 from trisystem.launcher import _ephemeral_low, free_ports, http_json
 
 
@@ -29,8 +31,7 @@ def test_a_reply_that_is_not_http_counts_as_nothing_answering() -> None:
     assert status == 0 and "GET /api/health" in str(reason)
 
 
-def test_ports_and_their_metrics_ports_lie_below_the_kernels_outgoing_range() -> None:
-    low = _ephemeral_low()
-    ports = free_ports(20, with_metrics=20)
-    if low >= 21000 + defaults.METRICS_OFFSET:
-        assert all(p + defaults.METRICS_OFFSET < low for p in ports)
+def test_ports_and_their_metrics_ports_lie_below_the_kernels_outgoing_range(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert _ephemeral_low() > 1024  # read from the kernel (or Linux's default)
+    monkeypatch.setattr(launcher, "_ephemeral_low", lambda: 25000)
+    assert all(p + defaults.METRICS_OFFSET < 25000 for p in free_ports(20, with_metrics=20))

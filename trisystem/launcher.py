@@ -210,7 +210,7 @@ def _ephemeral_low() -> int:
     """The first port the kernel hands out to outgoing connections. A server port at or above it can be taken by
     a client's own connection to it before the server binds: retrying a connect to a port nothing listens on, a
     socket whose source port happens to equal it connects to itself (TCP simultaneous open) and reads back its own
-    request; a CI run failed on "BadStatusLine: GET /api/health HTTP/1.1"."""
+    request (``make test`` failed on "BadStatusLine: GET /api/health HTTP/1.1")."""
     try:
         return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
     except (OSError, ValueError, IndexError):

@@ -35,12 +35,12 @@ class ViewSpec:
         return tile_views(images, self.cameras, self.view_size, self.crops)
 
 
-def _decoded(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[list[np.ndarray]]:
+def _decoded(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[tuple[np.ndarray, ...]]:
     """The episode's frames, each camera decoded in lockstep, in ``recipe.cameras`` order."""
     missing = [c for c in recipe.cameras if c not in ds.cameras]
     if missing:
         raise ValueError(f"dataset {ds.root} lacks camera(s) {missing}; has {list(ds.cameras)}")
-    yield from (list(views) for views in zip(*(ds.iter_frames(index, c) for c in recipe.cameras), strict=True))
+    yield from zip(*(ds.iter_frames(index, c) for c in recipe.cameras), strict=True)
 
 
 def episode_tiles(ds: DatasetUnion, index: int, recipe: ViewSpec) -> Iterator[np.ndarray]:
