@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from trisystem.views import CAMERAS, TABLE_CROPS, check_box, crop, tile_views
+from trisystem.views import CAMERAS, TABLE_CROPS, check_box, crop, parse_crop, tile_views
 
 
 def _frames(h: int = 100, w: int = 100) -> dict[str, np.ndarray]:
@@ -41,3 +41,13 @@ def test_bad_views_are_named():
     for box in [(0.5, 0.5, 0, 1), (0, 1.2, 0, 1), (0, 1, 0)]:
         with pytest.raises(ValueError, match="crop box"):
             check_box(box)
+
+
+def test_a_crop_given_as_text_is_parsed_or_refused_with_its_fault():
+    assert parse_crop("cam_high=0.24,0.72,0.06,0.94") == ("cam_high", (0.24, 0.72, 0.06, 0.94))
+    with pytest.raises(ValueError, match="CAMERA one of"):
+        parse_crop("cam_top=0,1,0,1")
+    with pytest.raises(ValueError, match="four numbers"):
+        parse_crop("cam_high=0,one,0,1")
+    with pytest.raises(ValueError, match="crop box"):
+        parse_crop("cam_high=0.5,0.3,0,1")

@@ -31,6 +31,18 @@ def check_box(box: Sequence[float]) -> Box:
     return top, bottom, left, right
 
 
+def parse_crop(text: str) -> tuple[str, Box]:
+    """``CAMERA=TOP,BOTTOM,LEFT,RIGHT`` (fractions) as (camera, box); ``ValueError`` naming what is wrong."""
+    camera, sep, rest = text.partition("=")
+    if not sep or camera not in CAMERAS:
+        raise ValueError(f"a crop is CAMERA=TOP,BOTTOM,LEFT,RIGHT with CAMERA one of {list(CAMERAS)}, got {text!r}")
+    try:
+        values = [float(x) for x in rest.split(",")]
+    except ValueError:
+        raise ValueError(f"crop {text!r}: the box must be four numbers, got {rest!r}") from None
+    return camera, check_box(values)
+
+
 def crop(frame: np.ndarray, box: Sequence[float]) -> np.ndarray:
     """The part of an H x W x C frame inside the fractional ``box`` (at least one pixel each way)."""
     top, bottom, left, right = check_box(box)

@@ -12,7 +12,10 @@ def _train(args: argparse.Namespace) -> int:
     from services.brain.learned import model as M
     from services.brain.learned.train import TrainArgs, train
 
-    recipe = M.get_recipe(args.recipe, **({"view_size": args.view_size} if args.view_size else {}))
+    views: dict[str, object] = {"view_size": args.view_size} if args.view_size else {}
+    if args.crop:
+        views["crops"] = {**M.get_recipe(args.recipe).crops, **dict(args.crop)}
+    recipe = M.get_recipe(args.recipe, **views)
     over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                               ("source", args.source), ("window", args.window),
                               ("rare_boost", args.rare_boost), ("alarms_per_segment", args.alarms_per_segment),
@@ -25,6 +28,15 @@ def _train(args: argparse.Namespace) -> int:
                              cache_dir=Path(args.cache) if args.cache else None, progress=not args.quiet))
     print(json.dumps(result.get("final", {}), indent=2))
     return 0
+
+
+def _crop(text: str) -> tuple[str, tuple[float, float, float, float]]:
+    from trisystem.views import parse_crop
+
+    try:
+        return parse_crop(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -63,6 +75,8 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     t.add_argument("--source", choices=("auto", "gt"), help="subtask labels (default auto)")
     t.add_argument("--arm-explicit", action="store_true", help="answers in the arm-explicit phrasing (Table 2)")
     t.add_argument("--view-size", type=int, default=0)
+    t.add_argument("--crop", action="append", default=[], type=_crop, metavar="CAMERA=TOP,BOTTOM,LEFT,RIGHT",
+                   help="keep this fractional box of a camera before resizing (replaces the recipe's for it)")
     t.add_argument("--window", type=int, help="frames on each side of a decision moment")
     t.add_argument("--rare-boost", type=int,
                    help="repeat rare (moment kind, answer) groups towards the median group, at most this often")
