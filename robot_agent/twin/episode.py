@@ -7,7 +7,9 @@ dropped object or a missed grasp (the last two injected by ``FaultConfig``). Lik
 runner then discards the rest of the chunk and asks for the next subtask. Per-frame ground truth: the subtask text
 and its index in ``vocab.all_texts``, whether the frame belongs to a segment that ended in an anomaly, and the fault
 kind active at that frame. With a ``PolicyDriver`` (``takeover``), a learned policy may drive an attempt's first
-frames (fault kind ``policy``) before the expert continues it.
+frames (fault kind ``policy``) before the expert continues it. With ``EpisodeConfig.park_rate``, an attempt that
+follows a completion may start with both arms driven home for a while (fault kind ``park``): the scene a stagnation
+reset leaves, some goals done and nothing moving, which demonstrations otherwise show only at the start.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
 from robot_agent.twin.takeover import PolicyDriver
 from trisystem import vocabulary
-from trisystem.dataset.columns import POLICY_FAULT
+from trisystem.dataset.columns import PARK_FAULT, POLICY_FAULT
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
 
@@ -94,6 +96,15 @@ class EpisodeConfig:
     horizon: int = 50
     max_steps: int = 2400  # 120 s at 20 Hz
     arm_explicit: bool = False
+    park_rate: float = 0.0  # probability that an attempt after a completion starts with the arms parked
+    park_frames: tuple[int, int] = (20, 60)  # how long they stay parked, drawn in [lo, hi]
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.park_rate <= 1.0:
+            raise ValueError(f"park_rate must be in [0, 1], got {self.park_rate}")
+        lo, hi = self.park_frames
+        if not 1 <= lo <= hi:
+            raise ValueError(f"park_frames must be 1 <= lo <= hi, got {self.park_frames}")
 
 
 class _Attempt:
@@ -118,7 +129,8 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
 
     Faults (when ``faults`` is given) are drawn from a generator seeded by (seed, scenario), so the same call
     gives the same episode. With a ``driver``, a fault-free first attempt may start under the learned policy it
-    asks (``takeover``), drawn from a generator of its own, so the other draws are those of a run without one.
+    asks (``takeover``), drawn from a generator of its own, so the other draws are those of a run without one;
+    parking draws from one of its own too.
     ``on_step`` gets a ``StepRecord`` per control step (frames present when the env renders), so a recorder can
     stream video without holding the episode in memory.
     """
@@ -128,6 +140,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
     all_texts = vocab.all_texts
     rng = np.random.default_rng([int(seed), 7919, len(scenario)])
     takeover_rng = np.random.default_rng([int(seed), 104729, len(scenario)])
+    park_rng = np.random.default_rng([int(seed), 1299709, len(scenario)])
     env.reset(scenario, seed)
 
     labels: list[str] = []
@@ -209,6 +222,18 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             attempt.hesitation_left = int(rng.integers(lo, hi + 1))
         attempt.fallen_before = set(task.fallen_objects(truth))
         ended = False
+        if cfg.park_rate and not driven and segments and segments[-1].outcome == "completed" \
+                and park_rng.uniform() < cfg.park_rate:
+            lo, hi = cfg.park_frames
+            until = min(frame + int(park_rng.integers(lo, hi + 1)), cfg.max_steps)
+            parked: PrivilegedTruth | None = truth
+            while parked is not None and frame < until:
+                home = planner.plan(env.state(), parked, vocab.terminal, cfg.horizon)
+                for action in home.actions[:until - frame]:
+                    parked = execute(env.state(), parked, action.astype(np.float64), PARK_FAULT)
+                    if parked is None:
+                        break
+            ended = parked is None
         if driven:
             attempt.fault = POLICY_FAULT
             until = min(frame + driven, cfg.max_steps)

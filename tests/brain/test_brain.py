@@ -105,6 +105,24 @@ def test_a_false_alarm_is_answered_by_the_running_subtask() -> None:
     assert all(62 <= m.frame < 138 for m in alarms if m.target == small)
 
 
+def test_parked_arms_are_stagnation_moments_of_the_subtask_after_them() -> None:
+    """Frames the twin recorded with both arms parked after a completion (``twin collect --park``) are asked
+    "stagnation timeout" and answered by the subtask the labels name after the park, whatever they say during it."""
+    large, small = VOCAB.subtasks[0].text, VOCAB.subtasks[1].text
+    auto = np.array([large] * 70 + [small] * 70, dtype=object)  # the labels switch 10 frames into the park
+    fault = np.array([""] * 140, dtype=object)
+    fault[60:80] = "park"
+    ep = Episode(dataset=None, index=0,  # type: ignore[arg-type]
+                 columns={"anomaly_gt": np.zeros(140, bool), "subtask_auto": auto, "fault_gt": fault},
+                 meta={"length": 140})
+    cfg = M.BrainTrainConfig(source="auto", window=2, stagnation_per_segment=0, park_stride=4)
+    parked = [m for m in episode_moments(ep, 0, cfg, np.random.default_rng(0)) if m.kind == "stagnation"]
+    assert [(m.frame, m.target, m.memory) for m in parked] == [
+        (f, small, VOCAB.memory_stagnation) for f in range(60, 80, 4)]
+    off = M.BrainTrainConfig(source="auto", window=2, stagnation_per_segment=0, park_stride=0)
+    assert not [m for m in episode_moments(ep, 0, off, np.random.default_rng(0)) if m.kind == "stagnation"]
+
+
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:
     """Trainers read several datasets as one: a moment of the second part must carry the union's episode index,
     so its image is that episode's frame (Episode.index counts within the part and named the first part's)."""

@@ -84,3 +84,28 @@ def test_fault_config_is_validated() -> None:
         FaultConfig(rate=1.5)
     with pytest.raises(ValueError, match="unknown fault"):
         FaultConfig(kinds=("sneeze",))
+
+
+def test_parked_arms_after_a_completion(env: TablewareEnv, vocab: Vocabulary) -> None:
+    cfg = EpisodeConfig(max_steps=420, park_rate=1.0, park_frames=(30, 30))
+    result = run_expert_episode(env, "ordered", 0, vocab=vocab, config=cfg)
+    _check_labels(result, vocab)
+    segs = result.segments
+    assert segs[0].outcome == "completed" and len(segs) >= 3
+    # each attempt after a completion opens with the park, under its own subtask's label
+    parked = [t for t, f in enumerate(result.faults) if f == "park"]
+    starts = [b.start for a, b in zip(segs, segs[1:], strict=False) if a.outcome == "completed"]
+    assert parked == [t for s in starts for t in range(s, min(s + 30, result.steps))]
+    assert result.subtasks[starts[0]] == segs[1].subtask != segs[0].subtask
+    # both arms driven back towards where they started
+    home = result.states[0]
+    first = range(starts[0], starts[0] + 30)
+    assert np.abs(result.states[first[-1]] - home).max() < np.abs(result.states[first[0]] - home).max()
+    assert np.abs(result.states[first[-1]][:6] - home[:6]).max() < 0.1
+
+
+def test_episode_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="park_rate"):
+        EpisodeConfig(park_rate=2.0)
+    with pytest.raises(ValueError, match="park_frames"):
+        EpisodeConfig(park_frames=(10, 5))

@@ -38,6 +38,9 @@ ACCIDENT_FAULTS = ("missed_grasp", "drop", "push", "knocked_over")
 # The frames a learned policy drove before the expert took over (``robot_agent.twin.takeover``): not the expert's
 # skill, so no trainer imitates them.
 POLICY_FAULT = "policy"
+# Frames where the expert parked both arms at home after a completion, before the next subtask (the state a
+# stagnation reset leaves on a robot): labelled with the next subtask, for the Brain; no trainer imitates them.
+PARK_FAULT = "park"
 
 ARROW_TYPES: dict[str, pa.DataType] = {
     "float32": pa.float32(),

@@ -17,7 +17,10 @@ m the runtime would send and the subtask that follows:
 - ``stagnation``: frames of a segment up to its last ``window``, m = "stagnation timeout", the segment's own
   subtask (after the reset the work is still to do, whatever is already done);
 - ``alarm``: frames inside a segment without an accident, m = "accident happened", the segment's own subtask: a
-  false ``<aci>`` from the Critic, where the scene shows what is left to do.
+  false ``<aci>`` from the Critic, where the scene shows what is left to do;
+- parked arms (frames the twin recorded as ``park``, ``twin collect --park``): every ``park_stride``-th one is a
+  ``stagnation`` sample answered by the subtask the labels name right after the park: after a stagnation reset the
+  runtime shows the arms at home with some goals done.
 
 ``window`` frames on each side of a boundary are samples too: the runtime's frame is never exactly the boundary
 frame. With ``arm_explicit`` the subtasks (answers and memories) are each attempt's recorded arm-explicit phrasing.
@@ -34,6 +37,7 @@ import numpy as np
 from services.brain.learned.model import BrainTrainConfig
 from services.common.learned.tiles import ViewSpec, cached_tiles
 from trisystem import vocabulary
+from trisystem.dataset.columns import PARK_FAULT
 from trisystem.dataset.reader import DatasetUnion, Episode
 
 KINDS = ("start", "completed", "accident", "stagnation", "alarm")
@@ -90,6 +94,21 @@ def _lead_frames(s: int, e: int, twin_end: int, window: int, stride: int) -> ran
     return range(max(s, twin_end - window), max(s, e - window), stride)
 
 
+def _parked(ep: Episode, labels: Sequence[str], stride: int, terminal: str) -> list[tuple[int, str]]:
+    """(frame, the subtask labelled right after the park) for every ``stride``-th frame of each park run (none
+    where the recording has no twin faults, as a real robot's)."""
+    out: list[tuple[int, str]] = []
+    if stride <= 0 or "fault_gt" not in ep.columns:
+        return out
+    park = np.asarray(ep.fault, dtype=str) == PARK_FAULT
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], park.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        after = labels[b] if b < len(labels) else ""
+        if after and after != terminal:
+            out += [(int(f), after) for f in range(a, b, stride)]
+    return out
+
+
 def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:
     """Every sample of one episode, ``index`` in the dataset (union) it was read from: ``ep.index`` counts within
     its own part, so it would name another episode's frames."""
@@ -122,6 +141,8 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
             inner = np.arange(first, e - w)
             if len(inner) and draws:
                 out += [Moment(index, int(f), kd, m, g) for f in rng.choice(inner, min(draws, len(inner)), False)]
+    out += [Moment(index, f, "stagnation", v.memory_stagnation, g)
+            for f, g in _parked(ep, labels, config.park_stride, v.terminal)]
     return out
 
 

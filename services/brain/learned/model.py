@@ -58,6 +58,7 @@ class BrainTrainConfig(OptimConfig):
     stagnation_per_segment: int = 4  # "stagnation timeout" samples drawn inside each segment
     alarms_per_segment: int = 2  # "accident happened" samples inside a segment without one (a false <aci>)
     lead_stride: int = 2  # every n-th frame from the twin's end of an accident to the labels' switch (0: none)
+    park_stride: int = 4  # every n-th frame of parked arms (``twin collect --park``) is a stagnation sample (0: none)
     # Moments that only the image decides (a cup down after a completion, what is left after righting it) are a
     # few % of the samples: each (kind, target) group is repeated towards the median group's size, at most this
     # many times per epoch (1: as recorded).

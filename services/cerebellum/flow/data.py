@@ -22,11 +22,11 @@ import numpy as np
 from services.cerebellum.flow.config import FlowConfig
 from services.common.learned.tiles import cached_tiles
 from trisystem import vocabulary
-from trisystem.dataset.columns import ENVIRONMENT_KEY, POLICY_FAULT
+from trisystem.dataset.columns import ENVIRONMENT_KEY, PARK_FAULT, POLICY_FAULT
 from trisystem.dataset.reader import DatasetUnion, Episode
 
-# injected faults and a learned policy's frames: their actions are not the skill
-FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter", POLICY_FAULT})
+# injected faults, a learned policy's frames and parked arms: their actions are not the skill
+FAULTY = frozenset({"missed_grasp", "drop", "hesitation", "jitter", POLICY_FAULT, PARK_FAULT})
 TIMED_OUT = "timeout"  # a recorded attempt's outcome when the episode ended before it did
 
 
