@@ -4,8 +4,9 @@
 # exports the checkpoints. Stages: `collect` (the 90 episodes of the Critic and the annotation model), `critic`,
 # `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum` (the flow policy on that set, and
 # the Single baseline's), `brain`, or `all` (default), in that order; `critic-paper` (the Critic on the paper set, an
-# experiment that does not replace the committed one; services/critic/learned/README.md) and `takeover` (recoveries
-# from the dev policy's states, services/cerebellum/README.md) run only when named.
+# experiment that does not replace the committed one; services/critic/learned/README.md), `takeover` (recoveries
+# from the dev policy's states, services/cerebellum/README.md) and `park` (arms parked mid-task, for the Brain;
+# services/brain/README.md) run only when named.
 # Hours of CPU on 2 cores: collection runs two recorders side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -103,6 +104,15 @@ stage_brain() {  # the learned Brain on the paper set's auto labels, scored agai
     --metrics "$DATA/brain/eval.json"
   cp "$DATA/brain/eval.json" "$DATA/brain/eval.png" "$DATA/brain/eval-left-cup.json" "$out/"
 }
+extra_part() {  # NAME "COLLECT FLAGS" SCENARIO SEED_START EPISODES [...]: a part beside the paper set, faults 0.3
+  local name=$1 how=$2; shift 2
+  while [ $# -gt 0 ]; do
+    # shellcheck disable=SC2086  # the flags are words
+    $T twin collect --scenario "$1" --seed-start "$2" --episodes "$3" --faults 0.3 --cups-right-only $how \
+      --out "$PAPER/$name" --resume
+    shift 3
+  done
+}
 stage_takeover() {  # an experiment: recoveries from a learned policy's own states (robot_agent/twin/takeover.py)
   # The policy (the dev checkpoint unless TAKEOVER_CHECKPOINT names one) drives the start of half of the fault-free
   # first attempts, then the expert takes over; seeds 200-249 (Fallen 200-219), beside the paper set as parts c, d.
@@ -113,20 +123,21 @@ stage_takeover() {  # an experiment: recoveries from a learned policy's own stat
   trap 'kill "$TAKEOVER_SERVER" 2> /dev/null || true' EXIT
   for _ in $(seq 120); do grep -q "ready in" "$log" && break; sleep 1; done
   grep -q "ready in" "$log" || { echo "the takeover Cerebellum did not start: $log" >&2; return 1; }
-  takeover_part() {  # NAME SCENARIO SEED_START EPISODES [...]
-    local name=$1; shift
-    while [ $# -gt 0 ]; do
-      $T twin collect --scenario "$1" --seed-start "$2" --episodes "$3" --faults 0.3 --cups-right-only \
-        --takeover "127.0.0.1:$port" --out "$PAPER/$name" --resume --batch 10
-      shift 3
-    done
-  }
-  takeover_part c ordered 200 50 fallen 200 10 2> "$PAPER/collect-c.log" &
+  local how="--takeover 127.0.0.1:$port --batch 10"
+  extra_part c "$how" ordered 200 50 fallen 200 10 2> "$PAPER/collect-c.log" &
   local c=$!
-  takeover_part d scattered 200 50 fallen 210 10 2> "$PAPER/collect-d.log" &
+  extra_part d "$how" scattered 200 50 fallen 210 10 2> "$PAPER/collect-d.log" &
   wait "$c" $!
   kill "$TAKEOVER_SERVER"
   for p in c d; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
+  wait
+}
+stage_park() {  # an experiment: arms parked at home after some completions (twin collect --park), parts e and f
+  # Seeds 300-314 of Ordered and Scattered, 300-314 of Fallen split between the two recorders; faults 0.3 as in a, b.
+  extra_part e "--park 0.5 --batch 8" ordered 300 15 fallen 300 8 2> "$PAPER/collect-e.log" &
+  extra_part f "--park 0.5 --batch 8" scattered 300 15 fallen 308 7 2> "$PAPER/collect-f.log" &
+  wait
+  for p in e f; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
   wait
 }
 stage_annotation() {
@@ -139,11 +150,12 @@ case "${1:-all}" in
   critic) stage_critic ;;
   critic-paper) stage_critic_paper ;;
   takeover) stage_takeover ;;
+  park) stage_park ;;
   annotation) stage_annotation ;;
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
   all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_brain ;;
-  *) echo "usage: $0 [collect|critic|critic-paper|takeover|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
+  *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"
