@@ -226,6 +226,10 @@ def test_a_served_policy_drives_the_first_frames_then_the_expert_takes_over(chec
     columns = {**ep.columns, "fault_gt": later, "anomaly_gt": np.zeros(ep.length, dtype=bool)}
     kept = frame_prompts(dataclasses.replace(ep, columns=columns), config) != ""
     assert kept[:21].all() and not kept[21:35].any() and kept[35:].all()
+    # parked arms (twin collect --park) the same
+    later[30:35] = "park"
+    kept = frame_prompts(dataclasses.replace(ep, columns=columns), config) != ""
+    assert kept[:21].all() and not kept[21:35].any() and kept[35:].all()
 
 
 def test_a_takeover_server_that_is_down_is_named(tmp_path: Path) -> None:

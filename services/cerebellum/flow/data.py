@@ -67,8 +67,10 @@ def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
     vocab = vocabulary.load()
     labels = ep.subtask(tc.source)
     arm, explicit, outcome = _attempt_of(ep)
-    # a frame whose chunk would reach into frames a policy drove is left out too: its targets are not the expert's
-    driven = np.concatenate([[0], np.cumsum(np.asarray(ep.fault, dtype=str) == POLICY_FAULT)])
+    # a frame whose chunk would reach into frames a policy drove or the arms parked is left out too: its targets are
+    # not the expert's skill
+    foreign = np.isin(np.asarray(ep.fault, dtype=str), (POLICY_FAULT, PARK_FAULT))
+    driven = np.concatenate([[0], np.cumsum(foreign)])
     for t in range(ep.length):
         label = str(labels[t])
         if (not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY
