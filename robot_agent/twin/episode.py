@@ -16,13 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
 from robot_agent.twin import task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.expert import ExpertPlanner
-from robot_agent.twin.faults import NO_FAULT, FaultConfig, draw_fault
+from robot_agent.twin.faults import NO_FAULT, FaultConfig, check_frames, check_rate, draw_fault, draw_frames
 from robot_agent.twin.takeover import PolicyDriver
 from trisystem import vocabulary
 from trisystem.dataset.columns import PARK_FAULT, POLICY_FAULT
@@ -100,11 +101,8 @@ class EpisodeConfig:
     park_frames: tuple[int, int] = (20, 60)  # how long they stay parked, drawn in [lo, hi]
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.park_rate <= 1.0:
-            raise ValueError(f"park_rate must be in [0, 1], got {self.park_rate}")
-        lo, hi = self.park_frames
-        if not 1 <= lo <= hi:
-            raise ValueError(f"park_frames must be 1 <= lo <= hi, got {self.park_frames}")
+        check_rate("park_rate", self.park_rate)
+        check_frames("park_frames", self.park_frames)
 
 
 class _Attempt:
@@ -197,6 +195,26 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             return None
         return after
 
+    def drive(truth: PrivilegedTruth, until: int, fault: str,
+              chunk: Callable[[PrivilegedTruth], tuple[np.ndarray, dict[str, np.ndarray] | None]]) -> bool:
+        """Execute the chunks ``chunk`` gives (its actions, and the frame's images if it rendered them) up to frame
+        ``until``, each frame labelled ``fault``, before the expert plans the attempt; True when it ended meanwhile."""
+        now: PrivilegedTruth | None = truth
+        while now is not None and frame < until:
+            actions, images = chunk(now)
+            for k, action in enumerate(actions[:until - frame]):
+                now = execute(env.state(), now, action.astype(np.float64), fault, images if k == 0 else None)
+                if now is None:
+                    break
+        return now is None
+
+    def policy_chunk(policy: PolicyDriver, subtask: str,
+                     _: PrivilegedTruth) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The learned policy's next chunk, up to the actions executed before the next request, and its images."""
+        images = env.render()
+        chunk = policy.chunk(images, env.state(), subtask, seed=int(takeover_rng.integers(1, 2**63)))
+        return chunk[:policy.config.executed], images
+
     while frame < cfg.max_steps:
         truth = env.truth()
         subtask = task.next_subtask(truth, "", vocab, arm_explicit=cfg.arm_explicit)
@@ -210,44 +228,26 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             fault = draw_fault(faults, rng, grasp_possible=held)
             attempted.add(base)
             if driver is not None and not fault and takeover_rng.uniform() < driver.config.rate:
-                lo, hi = driver.config.frames
-                driven = int(takeover_rng.integers(lo, hi + 1))
+                driven = draw_frames(driver.config.frames, takeover_rng)
         base_sub = vocab.base_of(subtask)
         arm = task.subtask_arm(vocab.get(subtask), truth, env.state())
         attempt = _Attempt(subtask, all_texts.index(subtask), frame, fault, arm,
                            task.explicit_phrasing(vocab, base_sub, truth, arm))
         if fault == "hesitation":
-            lo, hi = faults.hesitation_frames if faults else (10, 30)
             attempt.hesitation_at = frame + int(rng.integers(5, 60))
-            attempt.hesitation_left = int(rng.integers(lo, hi + 1))
+            attempt.hesitation_left = draw_frames(faults.hesitation_frames if faults else (10, 30), rng)
         attempt.fallen_before = set(task.fallen_objects(truth))
         ended = False
         if cfg.park_rate and not driven and segments and segments[-1].outcome == "completed" \
                 and park_rng.uniform() < cfg.park_rate:
-            lo, hi = cfg.park_frames
-            until = min(frame + int(park_rng.integers(lo, hi + 1)), cfg.max_steps)
-            parked: PrivilegedTruth | None = truth
-            while parked is not None and frame < until:
-                home = planner.plan(env.state(), parked, vocab.terminal, cfg.horizon)
-                for action in home.actions[:until - frame]:
-                    parked = execute(env.state(), parked, action.astype(np.float64), PARK_FAULT)
-                    if parked is None:
-                        break
-            ended = parked is None
+            until = min(frame + draw_frames(cfg.park_frames, park_rng), cfg.max_steps)
+            ended = drive(truth, until, PARK_FAULT,
+                          lambda now: (planner.plan(env.state(), now, vocab.terminal, cfg.horizon).actions, None))
         if driven:
+            assert driver is not None
             attempt.fault = POLICY_FAULT
-            until = min(frame + driven, cfg.max_steps)
-            now: PrivilegedTruth | None = truth
-            while now is not None and frame < until:
-                assert driver is not None
-                images = env.render()
-                chunk = driver.chunk(images, env.state(), subtask, seed=int(takeover_rng.integers(1, 2**63)))
-                for k, action in enumerate(chunk[:min(driver.config.executed, until - frame)]):
-                    now = execute(env.state(), now, action.astype(np.float64), POLICY_FAULT,
-                                  images if k == 0 else None)
-                    if now is None:
-                        break
-            ended = now is None
+            ended = drive(truth, min(frame + driven, cfg.max_steps), POLICY_FAULT,
+                          partial(policy_chunk, driver, subtask))
         while not ended and frame < cfg.max_steps:
             obs_state = env.state()
             truth = env.truth()

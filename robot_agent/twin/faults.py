@@ -17,6 +17,25 @@ FAULT_KINDS = ("missed_grasp", "drop", "hesitation", "jitter")
 NO_FAULT = ""
 
 
+def check_rate(what: str, rate: float) -> None:
+    """``ValueError`` naming ``what`` unless 0 <= rate <= 1 (a probability per attempt)."""
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"{what} must be in [0, 1], got {rate}")
+
+
+def check_frames(what: str, frames: tuple[int, int]) -> None:
+    """``ValueError`` naming ``what`` unless ``frames`` is a range 1 <= lo <= hi to draw a frame count from."""
+    lo, hi = frames
+    if not 1 <= lo <= hi:
+        raise ValueError(f"{what} must be a range 1 <= lo <= hi, got {frames}")
+
+
+def draw_frames(frames: tuple[int, int], rng: np.random.Generator) -> int:
+    """A frame count drawn uniformly from the range ``frames`` (both ends included)."""
+    lo, hi = frames
+    return int(rng.integers(lo, hi + 1))
+
+
 @dataclass(frozen=True)
 class FaultConfig:
     """``rate``: probability that a subtask's first attempt gets a fault; ``kinds``: which faults may occur."""
@@ -27,8 +46,8 @@ class FaultConfig:
     hesitation_frames: tuple[int, int] = (10, 30)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.rate <= 1.0:
-            raise ValueError(f"fault rate must be in [0, 1], got {self.rate}")
+        check_rate("fault rate", self.rate)
+        check_frames("hesitation frames", self.hesitation_frames)
         unknown = [k for k in self.kinds if k not in FAULT_KINDS]
         if unknown:
             raise ValueError(f"unknown fault kinds {unknown}; known: {FAULT_KINDS}")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 
+from robot_agent.twin.faults import check_frames, check_rate
 from trisystem.codec import chunk_from_proto, observation_to_proto
 from trisystem.observation import RobotObservation
 from trisystem.v1 import cerebellum_pb2, cerebellum_pb2_grpc
@@ -33,11 +34,8 @@ class TakeoverConfig:
     timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.rate <= 1.0:
-            raise ValueError(f"takeover rate must be in [0, 1], got {self.rate}")
-        lo, hi = self.frames
-        if not 1 <= lo <= hi:
-            raise ValueError(f"takeover frames must be a range 1 <= lo <= hi, got {self.frames}")
+        check_rate("takeover rate", self.rate)
+        check_frames("takeover frames", self.frames)
         if self.executed < 1:
             raise ValueError(f"executed must be >= 1, got {self.executed}")
 

@@ -97,16 +97,12 @@ def _lead_frames(s: int, e: int, twin_end: int, window: int, stride: int) -> ran
 def _parked(ep: Episode, labels: Sequence[str], stride: int, terminal: str) -> list[tuple[int, str]]:
     """(frame, the subtask labelled right after the park) for every ``stride``-th frame of each park run (none
     where the recording has no twin faults, as a real robot's)."""
-    out: list[tuple[int, str]] = []
     if stride <= 0 or "fault_gt" not in ep.columns:
-        return out
-    park = np.asarray(ep.fault, dtype=str) == PARK_FAULT
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], park.astype(np.int8), [0]])))
-    for a, b in zip(edges[::2], edges[1::2], strict=True):
-        after = labels[b] if b < len(labels) else ""
-        if after and after != terminal:
-            out += [(int(f), after) for f in range(a, b, stride)]
-    return out
+        return []
+    parks = [(a, b) for a, b, kind in runs([str(f) for f in ep.fault], terminal="") if kind == PARK_FAULT]
+    after = [labels[b] if b < len(labels) else "" for _, b in parks]
+    return [(f, g) for (a, b), g in zip(parks, after, strict=True) if g and g != terminal
+            for f in range(a, b, stride)]
 
 
 def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.random.Generator) -> list[Moment]:

@@ -69,14 +69,13 @@ def frame_prompts(ep: Episode, config: FlowConfig) -> np.ndarray:
     arm, explicit, outcome = _attempt_of(ep)
     # a frame whose chunk would reach into frames a policy drove or the arms parked is left out too: its targets are
     # not the expert's skill
-    foreign = np.isin(np.asarray(ep.fault, dtype=str), (POLICY_FAULT, PARK_FAULT))
-    driven = np.concatenate([[0], np.cumsum(foreign)])
+    foreign = np.concatenate([[0], np.cumsum(np.isin(np.asarray(ep.fault, dtype=str), (POLICY_FAULT, PARK_FAULT)))])
     for t in range(ep.length):
         label = str(labels[t])
         if (not label or label == vocab.terminal or ep.anomaly[t] or str(ep.fault[t]) in FAULTY
                 or outcome[t] == TIMED_OUT):
             continue
-        if driven[min(t + config.horizon, ep.length)] > driven[t]:
+        if foreign[min(t + config.horizon, ep.length)] > foreign[t]:
             continue
         base = vocab.base_of(label)
         if not tc.left_arm_bowls and base.object.endswith("bowl") and arm[t] == "left":
