@@ -54,6 +54,10 @@ def test_decision_moments_follow_the_segments(recorded: Path) -> None:
             assert m.memory.endswith(" completed")
         if m.kind == "stagnation":
             assert m.memory == VOCAB.memory_stagnation
+        if m.kind in ("start", "completed"):
+            assert m.offset is not None and abs(m.offset) <= cfg.window
+    completed = [m for m in moments if m.kind == "completed"]
+    assert completed and {m.frame - m.offset for m in completed if m.offset is not None} <= {e for _, e, _ in segs}
 
 
 def test_an_accident_followed_by_a_retry_is_a_moment_of_its_own() -> None:
@@ -148,6 +152,8 @@ def test_train_and_eval_write_their_figures(brain_checkpoint: Path, recorded: Pa
     res = json.loads(out.read_text())
     assert set(res["confusion"]) == set(M.answers(False)) and res["samples"] > 0
     assert sum(sum(r.values()) for r in res["confusion"].values()) == res["samples"]
+    completed = res["by_offset"]["completed"]
+    assert sum(c["samples"] for c in completed.values()) == res["by_kind"]["completed"]["samples"]
     assert res["latency"]["threads"] == 1 and (tmp_path / "eval.png").stat().st_size > 1000
 
 

@@ -50,6 +50,7 @@ class Moment:
     kind: str
     memory: str
     target: str
+    offset: int | None = None  # frames from the boundary asked about: the segment's end, or the episode's start
 
 
 def runs(labels: Sequence[str], terminal: str) -> list[tuple[int, int, str]]:
@@ -120,16 +121,16 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
     if not segs:
         return []
-    out = [Moment(index, f, "start", "", segs[0][2]) for f in range(0, min(n, w + 1))]
+    out = [Moment(index, f, "start", "", segs[0][2], f) for f in range(0, min(n, w + 1))]
     for k, (s, e, g, accident) in enumerate(segs):
         nxt = segs[k + 1][2] if k + 1 < len(segs) else v.terminal
         kind, memory = ("accident", v.memory_accident) if accident else ("completed", v.completed(g))
-        out += [Moment(index, f, kind, memory, nxt) for f in range(max(s, e - w), min(n, e + w + 1))]
+        out += [Moment(index, f, kind, memory, nxt, f - e) for f in range(max(s, e - w), min(n, e + w + 1))]
         if accident:
             ends = [b for b in aligned if abs(b - e) <= w]
             if ends and config.lead_stride > 0:
                 lead = _lead_frames(s, e, twin_end[ends[0]], w, config.lead_stride)
-                out += [Moment(index, f, kind, memory, nxt) for f in lead]
+                out += [Moment(index, f, kind, memory, nxt, f - e) for f in lead]
             continue
         # stagnation from the segment's first frame (the previous goal just done), alarms clear of its boundary
         for draws, kd, m, first in ((config.stagnation_per_segment, "stagnation", v.memory_stagnation, s),

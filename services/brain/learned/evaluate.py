@@ -1,6 +1,7 @@
 """Offline evaluation of a Brain checkpoint on held-out annotated episodes: next-subtask accuracy at the moments
 the runtime asks (``data``), by moment kind and by subtask, the confusion matrix of predicted against true next
-subtask (no plan as its own column), and ``Plan`` latency on one thread (three 224² frames in, tiling included)."""
+subtask (no plan as its own column), completion and accident moments by their offset in frames from the boundary
+they ask about (the labels' switch), and ``Plan`` latency on one thread (three 224² frames in, tiling included)."""
 
 from __future__ import annotations
 
@@ -67,6 +68,12 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
         by_kind[m.kind] += ok
         n_subtask[m.target] += 1
         by_subtask[m.target] += ok
+    by_offset: dict[str, dict[int, list[int]]] = {}
+    for m, ok in zip(s.moments, right, strict=True):
+        if m.offset is not None and m.kind in ("completed", "accident"):
+            cell = by_offset.setdefault(m.kind, {}).setdefault(m.offset, [0, 0])
+            cell[0] += ok
+            cell[1] += 1
     labels = list(dict.fromkeys(brain.answers + [NO_PLAN]))
     confusion = {t: {p: 0 for p in labels} for t in brain.answers}
     for p, t in zip(preds, truth, strict=True):
@@ -81,6 +88,8 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
         "by_kind": {kd: {"accuracy": by_kind[kd] / n_kind[kd], "ci95": wilson(by_kind[kd], n_kind[kd]),
                          "samples": n_kind[kd]} for kd in KINDS if n_kind[kd]},
         "by_subtask": {g: {"accuracy": by_subtask[g] / n_subtask[g], "samples": n_subtask[g]} for g in n_subtask},
+        "by_offset": {kd: {str(o): {"right": c[0], "samples": c[1]} for o, c in sorted(cells.items())}
+                      for kd, cells in by_offset.items()},
         "confusion": confusion, "latency": lat,
         "goals": {"accuracy>=0.98": k / n >= GOALS["accuracy"], "p50<=60ms": lat["p50_ms"] <= GOALS["p50_ms"],
                   "p99<=120ms": lat["p99_ms"] <= GOALS["p99_ms"]},
