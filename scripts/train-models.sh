@@ -56,8 +56,9 @@ stage_critic_paper() {  # an experiment, not exported: the paper set's auto labe
     --batch 6 --no-progress && $T annotate run --data "$1"; }
   left_cup "$DATA/critic-left/a" 0 & left_cup "$DATA/critic-left/b" 12 & wait
   held_out_sets
-  $T critic train --recipe tiny --data "${CRITIC_DATA[@]}" --source auto --out "$DATA/critic-paper" --frame-stride 6 \
-    --other-stride 8 --epochs 2 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2 --cache "$DATA/critic-cache"
+  $T critic train --recipe tiny --data "${CRITIC_DATA[@]}" --source auto --out "$DATA/critic-paper" --resume \
+    --frame-stride 6 --other-stride 8 --epochs 2 --aci-oversample 4 --val-fraction 0.1 --seed 0 --threads 2 \
+    --cache "$DATA/critic-cache"
   $T critic calibrate --checkpoint "$DATA/critic-paper" --data "${CRITIC_DATA[@]}"
   $T critic eval --checkpoint "$DATA/critic-paper" --data "${HELD_OUT[@]}" --source gt \
     --json "$DATA/critic-paper-eval-40.json"
