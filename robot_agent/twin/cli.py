@@ -73,11 +73,12 @@ class ScenarioScore:
     seconds: float = 0.0
 
 
-def _episode_config(max_steps: int | None, park_rate: float = 0.0, park_frames: tuple[int, int] = (20, 60)):
+def _episode_config(max_steps: int | None, park_rate: float = 0.0, park_frames: tuple[int, int] = (20, 60),
+                    late_right_rate: float = 0.0):
     from robot_agent.twin.episode import EpisodeConfig
 
     limits = {} if max_steps is None else {"max_steps": max_steps}
-    return EpisodeConfig(**limits, park_rate=park_rate, park_frames=park_frames)
+    return EpisodeConfig(**limits, park_rate=park_rate, park_frames=park_frames, late_right_rate=late_right_rate)
 
 
 def expert_eval(scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, max_steps: int | None = None,
@@ -189,7 +190,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
             cups_right_only: bool = False, append: bool = False, max_steps: int | None = None,
             progress: bool = True, resume: bool = False, batch: int = 10,
             takeover: TakeoverConfig | None = None, park_rate: float = 0.0,
-            park_frames: tuple[int, int] = (20, 60)) -> CollectSummary:
+            park_frames: tuple[int, int] = (20, 60), late_right_rate: float = 0.0) -> CollectSummary:
     """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
 
     Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
@@ -198,7 +199,8 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     closed every ``batch`` episodes, and each batch's episodes share files. ``resume`` skips the (scenario, seed)
     pairs the dataset already holds and appends the rest. With ``takeover``, the Cerebellum server it names drives
     the start of some first attempts (``robot_agent.twin.takeover``). ``park_rate`` parks both arms at home before
-    some attempts that follow a completion (``EpisodeConfig``; frames labelled ``park``).
+    some attempts that follow a completion (``EpisodeConfig``; frames labelled ``park``); ``late_right_rate`` leaves
+    some cups knocked over beside the running subtask lying until it is done.
     """
     from tqdm import tqdm
 
@@ -223,7 +225,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
                   file=sys.stderr)
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
-    episode_config = _episode_config(max_steps, park_rate, park_frames)
+    episode_config = _episode_config(max_steps, park_rate, park_frames, late_right_rate)
     driver = PolicyDriver(takeover) if takeover is not None else None
     config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
                            image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names),
@@ -268,7 +270,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                       args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress,
                       resume=args.resume, batch=args.batch,
                       takeover=TakeoverConfig(args.takeover, args.takeover_rate, tuple(args.takeover_frames))
-                      if args.takeover else None, park_rate=args.park, park_frames=tuple(args.park_frames))
+                      if args.takeover else None, park_rate=args.park, park_frames=tuple(args.park_frames),
+                      late_right_rate=args.late_right)
     rate = summary.episodes / summary.seconds * 60 if summary.seconds else 0.0
     skipped = f", {summary.skipped} already there" if summary.skipped else ""
     print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes{skipped}) "
@@ -342,6 +345,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
                         "labelled 'park', with the next subtask: the scene after a stagnation reset; default off)")
     p.add_argument("--park-frames", type=_positive_int, nargs=2, default=(20, 60), metavar=("LO", "HI"),
                    help="frames the arms stay parked, drawn in [LO, HI] (default 20 60: 1-3 s)")
+    p.add_argument("--late-right", type=_rate, default=0.0, metavar="RATE",
+                   help="share of cups knocked over beside the running subtask that lie until it is done and are "
+                        "righted after it, not at once (frames keep their fault label; default off)")
     p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",

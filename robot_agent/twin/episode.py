@@ -9,7 +9,10 @@ and its index in ``vocab.all_texts``, whether the frame belongs to a segment tha
 kind active at that frame. With a ``PolicyDriver`` (``takeover``), a learned policy may drive an attempt's first
 frames (fault kind ``policy``) before the expert continues it. With ``EpisodeConfig.park_rate``, an attempt that
 follows a completion may start with both arms driven home for a while (fault kind ``park``): the scene a stagnation
-reset leaves, some goals done and nothing moving, which demonstrations otherwise show only at the start.
+reset leaves, some goals done and nothing moving, which demonstrations otherwise show only at the start. With
+``EpisodeConfig.late_right_rate``, a cup knocked over beside the running subtask may be left lying until that
+subtask is done, and righted after it: the paper's Brain rights it "at the latest by the end of the current
+subtask", and a runtime whose Critic missed the fall asks the Brain only at the completion.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, check_frames, check_rate, draw_fault, draw_frames
 from robot_agent.twin.takeover import PolicyDriver
 from trisystem import vocabulary
-from trisystem.dataset.columns import PARK_FAULT, POLICY_FAULT
+from trisystem.dataset.columns import KNOCK_FAULTS, PARK_FAULT, POLICY_FAULT
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Vocabulary
 
@@ -99,10 +102,12 @@ class EpisodeConfig:
     arm_explicit: bool = False
     park_rate: float = 0.0  # probability that an attempt after a completion starts with the arms parked
     park_frames: tuple[int, int] = (20, 60)  # how long they stay parked, drawn in [lo, hi]
+    late_right_rate: float = 0.0  # probability that a cup knocked over beside the subtask lies until it is done
 
     def __post_init__(self) -> None:
         check_rate("park_rate", self.park_rate)
         check_frames("park_frames", self.park_frames)
+        check_rate("late_right_rate", self.late_right_rate)
 
 
 class _Attempt:
@@ -117,6 +122,7 @@ class _Attempt:
         self.hesitation_at = -1
         self.dropped = False
         self.fallen_before: set[str] = set()  # objects already down when the attempt began
+        self.late = False  # a cup fell beside it and the attempt goes on to its completion
 
 
 def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: FaultConfig | None = None,
@@ -128,7 +134,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
     Faults (when ``faults`` is given) are drawn from a generator seeded by (seed, scenario), so the same call
     gives the same episode. With a ``driver``, a fault-free first attempt may start under the learned policy it
     asks (``takeover``), drawn from a generator of its own, so the other draws are those of a run without one;
-    parking draws from one of its own too.
+    parking and late righting draw from their own too.
     ``on_step`` gets a ``StepRecord`` per control step (frames present when the env renders), so a recorder can
     stream video without holding the episode in memory.
     """
@@ -139,6 +145,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
     rng = np.random.default_rng([int(seed), 7919, len(scenario)])
     takeover_rng = np.random.default_rng([int(seed), 104729, len(scenario)])
     park_rng = np.random.default_rng([int(seed), 1299709, len(scenario)])
+    late_rng = np.random.default_rng([int(seed), 15485863, len(scenario)])
     env.reset(scenario, seed)
 
     labels: list[str] = []
@@ -167,12 +174,16 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         if env.push_started_at is not None and push_frame is None:
             push_frame = frame
         new_fallen = set(task.fallen_objects(truth)) - attempt.fallen_before
-        if new_fallen and attempt.anomaly_at is None:
-            attempt.anomaly_at = frame + PUSH_SETTLE
+        if new_fallen and attempt.anomaly_at is None and not attempt.late:
+            own = set(task.subtask_objects(vocab.base_of(attempt.subtask)))
+            if cfg.late_right_rate and not new_fallen & own and late_rng.uniform() < cfg.late_right_rate:
+                attempt.late = True
+            else:
+                attempt.anomaly_at = frame + PUSH_SETTLE
             if not attempt.fault:
                 pushed = push_frame is not None and push_frame >= attempt.start
                 attempt.fault = "push" if pushed else "knocked_over"
-        if attempt.fault in ("push", "knocked_over"):
+        if attempt.fault in KNOCK_FAULTS:
             frame_fault = attempt.fault
         if images is None:
             images = env.render() if env.config.render else {}

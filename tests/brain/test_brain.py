@@ -127,6 +127,26 @@ def test_parked_arms_are_stagnation_moments_of_the_subtask_after_them() -> None:
     assert not [m for m in episode_moments(ep, 0, off, np.random.default_rng(0)) if m.kind == "stagnation"]
 
 
+def test_a_cup_left_lying_until_the_completion_is_righted_after_it() -> None:
+    """Late righting (``twin collect --late-right``): a cup pushed over at frame 30 lies while the large bowl goes on
+    to its completion. That completion is answered by righting the cup, and no stagnation or alarm sample is drawn
+    while it lies (either answer would do there: now or at the completion)."""
+    large, right = VOCAB.subtasks[0].text, next(s.text for s in VOCAB.subtasks if s.recovery)
+    gt = np.array([large] * 60 + [right] * 40, dtype=object)
+    fault = np.array([""] * 100, dtype=object)
+    fault[30:60] = "push"
+    ep = Episode(dataset=None, index=0,  # type: ignore[arg-type]
+                 columns={"anomaly_gt": np.zeros(100, bool), "subtask_gt": gt, "fault_gt": fault},
+                 meta={"length": 100, "segments/start": [0, 60], "segments/end": [60, 100],
+                       "segments/outcome": ["completed", "completed"]})
+    cfg = M.BrainTrainConfig(source="gt", window=2, stagnation_per_segment=20, alarms_per_segment=20)
+    moments = episode_moments(ep, 0, cfg, np.random.default_rng(0))
+    done = [m for m in moments if m.kind == "completed" and m.memory == VOCAB.completed(large)]
+    assert {m.frame for m in done} == set(range(58, 63)) and {m.target for m in done} == {right}
+    inside = [m for m in moments if m.kind in ("stagnation", "alarm") and m.target == large]
+    assert inside and all(m.frame < 30 for m in inside)
+
+
 def test_samples_of_a_later_part_show_that_parts_frames(recorded: Path, tmp_path: Path) -> None:
     """Trainers read several datasets as one: a moment of the second part must carry the union's episode index,
     so its image is that episode's frame (Episode.index counts within the part and named the first part's)."""

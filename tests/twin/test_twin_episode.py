@@ -104,8 +104,26 @@ def test_parked_arms_after_a_completion(env: TablewareEnv, vocab: Vocabulary) ->
     assert np.abs(result.states[first[-1]][:6] - home[:6]).max() < 0.1
 
 
+def test_a_cup_knocked_beside_the_subtask_may_lie_until_it_is_done(env: TablewareEnv, vocab: Vocabulary) -> None:
+    # seed 0's push (second subtask) with late righting: the attempt goes on to its completion, then the cup
+    result = run_expert_episode(env, "fallen", 0, vocab=vocab, config=EpisodeConfig(max_steps=800,
+                                                                                   late_right_rate=1.0))
+    _check_labels(result, vocab)
+    pushed = [s for s in result.segments if s.fault == "push"]
+    assert pushed and result.push_frame is not None and pushed[0].start <= result.push_frame < pushed[0].end
+    assert pushed[0].outcome == "completed" and not vocab.get(pushed[0].subtask).recovery
+    assert not result.anomaly.any()
+    after = result.segments[result.segments.index(pushed[0]) + 1]
+    assert vocab.get(after.subtask).recovery and after.outcome == "completed"
+    # the frames from the cup's fall to the completion keep the push's label
+    fell = result.faults.index("push")
+    assert result.push_frame <= fell and set(result.faults[fell:pushed[0].end]) == {"push"}
+
+
 def test_episode_config_is_validated() -> None:
     with pytest.raises(ValueError, match="park_rate"):
         EpisodeConfig(park_rate=2.0)
     with pytest.raises(ValueError, match="park_frames"):
         EpisodeConfig(park_frames=(10, 5))
+    with pytest.raises(ValueError, match="late_right_rate"):
+        EpisodeConfig(late_right_rate=-0.1)

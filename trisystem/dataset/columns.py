@@ -35,6 +35,9 @@ NO_SUBTASK_INDEX = -1
 # Fault kinds (``fault_gt``) that are accidents: the Critic's ``<aci>`` must catch them. The others (hesitation,
 # jitter) are noise the policy should ride through.
 ACCIDENT_FAULTS = ("missed_grasp", "drop", "push", "knocked_over")
+# The accidents that leave an object lying (Fallen's push, an arm's knock): on a recording with late righting
+# (``twin collect --late-right``) their frames may run on to the completion of the subtask beside them.
+KNOCK_FAULTS = ("push", "knocked_over")
 # The frames a learned policy drove before the expert took over (``robot_agent.twin.takeover``): not the expert's
 # skill, so no trainer imitates them.
 POLICY_FAULT = "policy"

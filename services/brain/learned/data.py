@@ -18,6 +18,9 @@ m the runtime would send and the subtask that follows:
   subtask (after the reset the work is still to do, whatever is already done);
 - ``alarm``: frames inside a segment without an accident, m = "accident happened", the segment's own subtask: a
   false ``<aci>`` from the Critic, where the scene shows what is left to do;
+- a cup knocked over beside a subtask that went on to its completion (``twin collect --late-right``) makes no
+  moment of its own: the completion is answered by righting it, as the labels say, and no ``stagnation`` or
+  ``alarm`` sample is drawn while it lies;
 - parked arms (frames the twin recorded as ``park``, ``twin collect --park``): every ``park_stride``-th one is a
   ``stagnation`` sample answered by the subtask the labels name right after the park: after a stagnation reset the
   runtime shows the arms at home with some goals done.
@@ -37,7 +40,7 @@ import numpy as np
 from services.brain.learned.model import BrainTrainConfig
 from services.common.learned.tiles import ViewSpec, cached_tiles
 from trisystem import vocabulary
-from trisystem.dataset.columns import PARK_FAULT
+from trisystem.dataset.columns import KNOCK_FAULTS, PARK_FAULT
 from trisystem.dataset.reader import DatasetUnion, Episode
 
 KINDS = ("start", "completed", "accident", "stagnation", "alarm")
@@ -116,6 +119,7 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
     # align_intervals keeps each accident, in order: the twin's own end of the i-th aligned one
     twin_end = dict(zip(aligned, (b for _, b in ep.accidents()), strict=True))
     segs = attempts(labels, aligned, v.terminal, w)
+    knocked = np.isin(ep.fault, KNOCK_FAULTS) if "fault_gt" in ep.columns else np.zeros(n, dtype=bool)
     if config.arm_explicit:
         named = [(s, e, _explicit(ep, s, e, g), a) for s, e, g, a in segs]
         segs = [(s, e, g, a) for s, e, g, a in named if g is not None]
@@ -132,10 +136,12 @@ def episode_moments(ep: Episode, index: int, config: BrainTrainConfig, rng: np.r
                 lead = _lead_frames(s, e, twin_end[ends[0]], w, config.lead_stride)
                 out += [Moment(index, f, kind, memory, nxt, f - e) for f in lead]
             continue
-        # stagnation from the segment's first frame (the previous goal just done), alarms clear of its boundary
+        # stagnation from the segment's first frame (the previous goal just done), alarms clear of its boundary;
+        # neither where a knocked cup lies beside the subtask (late righting): it is to be righted, now or next
         for draws, kd, m, first in ((config.stagnation_per_segment, "stagnation", v.memory_stagnation, s),
                                     (config.alarms_per_segment, "alarm", v.memory_accident, s + w)):
             inner = np.arange(first, e - w)
+            inner = inner[~knocked[inner]]
             if len(inner) and draws:
                 out += [Moment(index, int(f), kd, m, g) for f in rng.choice(inner, min(draws, len(inner)), False)]
     out += [Moment(index, f, "stagnation", v.memory_stagnation, g)
