@@ -5,8 +5,9 @@
 # `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum` (the flow policy on that set, and
 # the Single baseline's), `brain`, or `all` (default), in that order; `critic-paper` (the Critic on the paper set, an
 # experiment that does not replace the committed one; services/critic/learned/README.md), `takeover` (recoveries
-# from the dev policy's states, services/cerebellum/README.md) and `park` (arms parked mid-task, for the Brain;
-# services/brain/README.md) run only when named.
+# from the dev policy's states, services/cerebellum/README.md) and `late` (knocked cups righted after the subtask
+# beside them, for the Brain; services/brain/README.md) run only when named; `park` (arms parked mid-task, the
+# Brain's parts e and f) runs in `all` before `brain`.
 # Hours of CPU on 2 cores: collection runs two recorders side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -92,11 +93,12 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
     --manifest models/MANIFEST.json
 }
 
-stage_brain() {  # the learned Brain on the paper set's auto labels, scored against the twin's truth held out
+stage_brain() {  # the learned Brain on the paper set's auto labels and the parked-arms parts (`park`), scored
+  # against the twin's truth held out
   # exported under tiny-dev until the accuracy goal is met: a checkpoint in models/brain/tiny becomes the default
   local out=${BRAIN_OUT:-models/brain/tiny-dev}
-  $T brain train --data "$PAPER/a" "$PAPER/b" --out "$DATA/brain/tiny" --epochs 4 --seed 0 --threads 2 \
-    --cache "$DATA/brain-cache"
+  $T brain train --data "$PAPER/a" "$PAPER/b" "$PAPER/e" "$PAPER/f" --out "$DATA/brain/tiny" --epochs 4 --seed 0 \
+    --threads 2 --cache "$DATA/brain-cache"
   held_out_sets  # the Brain's: seeds 1100-1107; Left cup apart (out of distribution)
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval-left" --source gt \
@@ -133,12 +135,20 @@ stage_takeover() {  # an experiment: recoveries from a learned policy's own stat
   for p in c d; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
   wait
 }
-stage_park() {  # an experiment: arms parked at home after some completions (twin collect --park), parts e and f
+stage_park() {  # the Brain's extra data: arms parked at home after some completions (twin collect --park), parts e, f
   # Seeds 300-314 of Ordered and Scattered, 300-314 of Fallen split between the two recorders; faults 0.3 as in a, b.
   extra_part e "--park 0.5 --batch 8" ordered 300 15 fallen 300 8 2> "$PAPER/collect-e.log" &
   extra_part f "--park 0.5 --batch 8" scattered 300 15 fallen 308 7 2> "$PAPER/collect-f.log" &
   wait
   for p in e f; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
+  wait
+}
+stage_late() {  # an experiment: cups knocked beside a subtask lie until it is done (twin collect --late-right)
+  # Fallen seeds 320-349, faults 0.3 as in a, b, split between the two recorders: parts g and h, for the Brain.
+  extra_part g "--late-right 1.0 --batch 8" fallen 320 15 2> "$PAPER/collect-g.log" &
+  extra_part h "--late-right 1.0 --batch 8" fallen 335 15 2> "$PAPER/collect-h.log" &
+  wait
+  for p in g h; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
   wait
 }
 stage_annotation() {
@@ -152,11 +162,14 @@ case "${1:-all}" in
   critic-paper) stage_critic_paper ;;
   takeover) stage_takeover ;;
   park) stage_park ;;
+  late) stage_late ;;
   annotation) stage_annotation ;;
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
-  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_brain ;;
-  *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|annotation|data|cerebellum|brain|all]" >&2; exit 2 ;;
+  all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_park
+    stage_brain ;;
+  *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|late|annotation|data|cerebellum|brain|all]" >&2
+    exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"
