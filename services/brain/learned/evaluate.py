@@ -63,13 +63,12 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     right = [p == t for p, t in zip(preds, truth, strict=True)]
     by_kind, by_subtask = Counter[str](), Counter[str]()
     n_kind, n_subtask = Counter[str](), Counter[str]()
+    by_offset: dict[str, dict[int, list[int]]] = {}
     for m, ok in zip(s.moments, right, strict=True):
         n_kind[m.kind] += 1
         by_kind[m.kind] += ok
         n_subtask[m.target] += 1
         by_subtask[m.target] += ok
-    by_offset: dict[str, dict[int, list[int]]] = {}
-    for m, ok in zip(s.moments, right, strict=True):
         if m.offset is not None and m.kind in ("completed", "accident"):
             cell = by_offset.setdefault(m.kind, {}).setdefault(m.offset, [0, 0])
             cell[0] += ok
