@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from robot_agent.twin.episode import EpisodeConfig
     from robot_agent.twin.takeover import TakeoverConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
@@ -73,23 +74,26 @@ class ScenarioScore:
     seconds: float = 0.0
 
 
-def _episode_config(max_steps: int | None, park_rate: float = 0.0, park_frames: tuple[int, int] = (20, 60),
-                    late_right_rate: float = 0.0):
+def _episode_config(args: argparse.Namespace) -> EpisodeConfig:
+    """The episode runner's settings from a command's options (the runner's defaults for those it lacks)."""
     from robot_agent.twin.episode import EpisodeConfig
 
-    limits = {} if max_steps is None else {"max_steps": max_steps}
-    return EpisodeConfig(**limits, park_rate=park_rate, park_frames=park_frames, late_right_rate=late_right_rate)
+    park_frames = getattr(args, "park_frames", None)
+    given = {"max_steps": args.max_steps, "park_rate": getattr(args, "park", None),
+             "park_frames": tuple(park_frames) if park_frames is not None else None,
+             "late_right_rate": getattr(args, "late_right", None)}
+    return EpisodeConfig(**{k: v for k, v in given.items() if v is not None})
 
 
-def expert_eval(scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, max_steps: int | None = None,
-                progress: bool = True) -> dict[str, ScenarioScore]:
+def expert_eval(scenarios: tuple[str, ...], episodes: int, seed_start: int = 0,
+                config: EpisodeConfig | None = None, progress: bool = True) -> dict[str, ScenarioScore]:
     """Run the scripted expert (faults off, rendering off) on ``episodes`` seeds of each scenario."""
     from tqdm import tqdm
 
     from robot_agent.twin.env import TablewareEnv, TwinConfig
-    from robot_agent.twin.episode import run_expert_episode
+    from robot_agent.twin.episode import EpisodeConfig, run_expert_episode
 
-    episode_config = _episode_config(max_steps)
+    episode_config = config or EpisodeConfig()
 
     scores = {s: ScenarioScore() for s in scenarios}
     env = TablewareEnv(TwinConfig(render=False))
@@ -125,7 +129,7 @@ def format_table(scores: dict[str, ScenarioScore]) -> str:
 
 
 def _cmd_expert_eval(args: argparse.Namespace) -> int:
-    scores = expert_eval(scenarios_of(args.scenario), args.episodes, args.seed_start, args.max_steps,
+    scores = expert_eval(scenarios_of(args.scenario), args.episodes, args.seed_start, _episode_config(args),
                          progress=not args.no_progress)
     print(format_table(scores))
     for name, s in scores.items():
@@ -187,10 +191,9 @@ def recorded_pairs(out: Path) -> set[tuple[str, int]]:
 
 
 def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: int = 0, fault_rate: float = 0.0,
-            cups_right_only: bool = False, append: bool = False, max_steps: int | None = None,
+            cups_right_only: bool = False, append: bool = False, config: EpisodeConfig | None = None,
             progress: bool = True, resume: bool = False, batch: int = 10,
-            takeover: TakeoverConfig | None = None, park_rate: float = 0.0,
-            park_frames: tuple[int, int] = (20, 60), late_right_rate: float = 0.0) -> CollectSummary:
+            takeover: TakeoverConfig | None = None) -> CollectSummary:
     """Record ``episodes`` expert episodes per scenario (seeds ``seed_start``...) as a LeRobot v3.0 dataset.
 
     Frames stream from the episode runner's ``on_step`` into the video encoders; the ground-truth labels (known
@@ -198,14 +201,14 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     dataset at once, so a collection killed midway keeps every finished episode (``DatasetWriter``); the writer is
     closed every ``batch`` episodes, and each batch's episodes share files. ``resume`` skips the (scenario, seed)
     pairs the dataset already holds and appends the rest. With ``takeover``, the Cerebellum server it names drives
-    the start of some first attempts (``robot_agent.twin.takeover``). ``park_rate`` parks both arms at home before
-    some attempts that follow a completion (``EpisodeConfig``; frames labelled ``park``); ``late_right_rate`` leaves
-    some cups knocked over beside the running subtask lying until it is done.
+    the start of some first attempts (``robot_agent.twin.takeover``). ``config`` (``EpisodeConfig``) sets the
+    limits, parked arms before some attempts after a completion (frames labelled ``park``) and cups knocked over
+    beside the running subtask left lying until it is done.
     """
     from tqdm import tqdm
 
     from robot_agent.twin.env import ENVIRONMENT_NAMES, TablewareEnv, TwinConfig, environment_state
-    from robot_agent.twin.episode import FaultConfig, run_expert_episode
+    from robot_agent.twin.episode import EpisodeConfig, FaultConfig, run_expert_episode
     from robot_agent.twin.takeover import PolicyDriver
     from trisystem.dataset.columns import DatasetConfig
     from trisystem.dataset.writer import DatasetWriter
@@ -225,7 +228,7 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
                   file=sys.stderr)
     env = TablewareEnv(TwinConfig(render=True, cups_right_only=cups_right_only))
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
-    episode_config = _episode_config(max_steps, park_rate, park_frames, late_right_rate)
+    episode_config = config or EpisodeConfig()
     driver = PolicyDriver(takeover) if takeover is not None else None
     config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
                            image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names),
@@ -267,11 +270,10 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from robot_agent.twin.takeover import TakeoverConfig
 
     summary = collect(args.out, scenarios_of(args.scenario), args.episodes, args.seed_start, args.faults,
-                      args.cups_right_only, args.append, args.max_steps, progress=not args.no_progress,
+                      args.cups_right_only, args.append, _episode_config(args), progress=not args.no_progress,
                       resume=args.resume, batch=args.batch,
                       takeover=TakeoverConfig(args.takeover, args.takeover_rate, tuple(args.takeover_frames))
-                      if args.takeover else None, park_rate=args.park, park_frames=tuple(args.park_frames),
-                      late_right_rate=args.late_right)
+                      if args.takeover else None)
     rate = summary.episodes / summary.seconds * 60 if summary.seconds else 0.0
     skipped = f", {summary.skipped} already there" if summary.skipped else ""
     print(f"wrote {summary.episodes} episodes ({summary.frames} frames, {summary.success} expert successes{skipped}) "
@@ -286,7 +288,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from robot_agent.twin.render import render_episode
 
     result = render_episode(args.scenario, args.seed, args.out, fault_rate=args.faults, cells=args.cells,
-                            max_steps=args.max_steps)
+                            config=_episode_config(args))
     print(f"{args.scenario} seed {args.seed}: {'success' if result.success else 'FAILED'} in {result.frames} frames")
     print(f"video: {result.video}")
     print(f"contact sheet: {result.contact_sheet}")

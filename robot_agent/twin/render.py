@@ -10,12 +10,16 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import av
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from trisystem.video import Mp4Writer
+
+if TYPE_CHECKING:
+    from robot_agent.twin.episode import EpisodeConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -95,7 +99,7 @@ def contact_sheet(video: Path, out: Path, labels: list[str], anomalies: list[boo
 
 
 def render_episode(scenario: str, seed: int, out_dir: str | Path, fault_rate: float = 0.0, cells: int = 24,
-                   max_steps: int | None = None) -> RenderResult:
+                   config: EpisodeConfig | None = None) -> RenderResult:
     """Run one expert episode with rendering on and write ``<scenario>_seed<seed>.mp4`` and ``..._sheet.png``."""
     from robot_agent.twin.env import TablewareEnv, TwinConfig
     from robot_agent.twin.episode import EpisodeConfig, FaultConfig, run_expert_episode
@@ -123,7 +127,7 @@ def render_episode(scenario: str, seed: int, out_dir: str | Path, fault_rate: fl
 
     try:
         result = run_expert_episode(env, scenario, seed, faults=faults, on_step=on_step,
-                                    config=EpisodeConfig() if max_steps is None else EpisodeConfig(max_steps=max_steps))
+                                    config=config or EpisodeConfig())
     finally:
         mp4.close()
         env.close()
