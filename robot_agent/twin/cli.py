@@ -230,15 +230,15 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     faults = FaultConfig(rate=fault_rate) if fault_rate > 0 else None
     episode_config = config or EpisodeConfig()
     driver = PolicyDriver(takeover) if takeover is not None else None
-    config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
-                           image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names),
-                           environment_names=ENVIRONMENT_NAMES)
+    dataset_config = DatasetConfig(fps=int(env.spec.control_hz), cameras=tuple(env.spec.cameras),
+                                   image_size=env.spec.image_size, joint_names=tuple(env.spec.joint_names),
+                                   environment_names=ENVIRONMENT_NAMES)
     t0 = time.perf_counter()
     success = written_episodes = written_frames = 0
     try:
         with tqdm(total=len(plan), desc="collect", unit="ep", disable=not progress, file=sys.stderr) as bar:
             for start in range(0, len(plan), batch):
-                with DatasetWriter(out, config, append=append or resume or start > 0) as writer:
+                with DatasetWriter(out, dataset_config, append=append or resume or start > 0) as writer:
                     first_episodes, first_frames = writer.num_episodes, writer.num_frames
                     for scenario, seed in plan[start:start + batch]:
                         writer.begin_episode()
