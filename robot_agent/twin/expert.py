@@ -7,7 +7,9 @@ Cerebellum and the episode runner both call it chunk after chunk with fresh obse
 
 Grasps: a cup is taken whole, top-down, across its body; a bowl by its vertical lip (one finger inside, one
 outside) at the side where the gripper's closing axis is radial to the bowl; a fallen cup across its body from
-above, then lifted and turned about the closing axis until it stands, set down and released. The arm is the one
+above, then lifted and turned about the closing axis until it stands, set down and released. Turning leaves the
+hand's wide housing hanging low behind the cup, so before the turn the lying cup is yawed and carried a few cm
+until that footprint (``hand``) clears the other tableware. The arm is the one
 named by an arm-explicit subtask, else chosen by reachability (``task.subtask_arm``).
 """
 
@@ -20,9 +22,9 @@ import mink
 import mujoco
 import numpy as np
 
-from robot_agent.twin import kinematics, rotations, scene, task
-from robot_agent.twin.geometry import REACH_MAX, REACH_MIN, base_xy
-from robot_agent.twin.tableware import CUPS, PLATE, SHAPES, Shell
+from robot_agent.twin import hand, kinematics, rotations, scene, task
+from robot_agent.twin.geometry import REACH_MAX, REACH_MIN, base_xy, reach_margin
+from robot_agent.twin.tableware import CUP, CUPS, PLATE, SHAPES, Shell
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Subtask, Vocabulary
 
@@ -34,6 +36,16 @@ FINGERTIP_BELOW_SITE = 0.024  # fingertips reach this far past the grasp site al
 IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
 IDLE_RISE = 0.012  # m per control step
 RIGHTING_DROP = 0.01  # m: a righted cup is released this high above the table
+BACK_OFF = 0.08  # m: an opened gripper backs off this far along its approach axis before it rises
+# Where a righted cup may be set down: within SET_DOWN_REACH (m) of where it lay, on a SET_DOWN_STEP grid, with the
+# hand yawed about the vertical; the hand and its back-off keep SET_DOWN_GAP (m) from the other tableware.
+SET_DOWN_STEP = 0.03
+SET_DOWN_REACH = 0.065
+SET_DOWN_GAP = 0.01
+# A righted cup leaves the hand's approach axis horizontal: one further than OFF_RADIAL (rad) from the arm's radial
+# heading strains the wrist, and a yaw never ends further than MAX_OFF_RADIAL (the IK fell short and stalled there)
+OFF_RADIAL = math.radians(30)
+MAX_OFF_RADIAL = math.radians(75)
 PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
 # A measured state may overshoot a joint limit this much (rad; gripper opening) and still be planned: a push in a
 # Fallen recording drove the right wrist 0.19 rad past its limit. Far beyond it is no state of this robot.
@@ -272,7 +284,7 @@ class ExpertPlanner:
 
     def _release_and_lift(self, g: kinematics.GraspFrame | Waypoint) -> list[Waypoint]:
         """Open, back off along the approach axis (clear of the object), then rise."""
-        back = g.position - 0.08 * g.rotation[:, 0]
+        back = g.position - BACK_OFF * g.rotation[:, 0]
         up = back + np.array([0.0, 0.0, 0.06])
         return [Waypoint(g.position, g.rotation, OPEN, self.config.open_steps, "release"),
                 self._move(g.position, g.rotation, back, g.rotation, OPEN, "withdraw", slow=True),
@@ -309,9 +321,7 @@ class ExpertPlanner:
             bottom = _obj(truth, held[0])[0][2]
             if g.gripper <= HELD_MAX_OPENING and bottom > RIGHTING_DROP + 0.005:
                 # righted but still in the air (the chunk ended mid-way): set it down before letting go
-                down = g.position - np.array([0.0, 0.0, bottom - RIGHTING_DROP])
-                return [self._move(g.position, g.rotation, down, g.rotation, CLOSED, "place", slow=True),
-                        *self._release_and_lift(Waypoint(down, g.rotation, CLOSED, 1, "place"))]
+                return self._set_down(truth, held[0], arm, g.position, g.rotation, g.position[2] - bottom)
             return self._release_and_lift(g)
         cup = tilted[0]
         pos, rot = _obj(truth, cup)
@@ -340,16 +350,75 @@ class ExpertPlanner:
         else:
             cur, cur_r = g.position, g.rotation
             site_along = float(np.dot(g.position - pos, up))
-        # lift high enough that the turned cup clears the table, then turn it upright about the closing axis
+        # turned upright about the closing axis, the approach axis lies horizontal
         turn = rotations.rot_between(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))
-        final_r = turn @ cur_r
-        safe_z = max(cur[2], site_along + 0.05)
-        if cur[2] < safe_z - 0.005:
-            lifted = np.array([cur[0], cur[1], safe_z])
-            wps.append(self._move(cur, cur_r, lifted, cur_r, CLOSED, "lift", slow=True))
+        return wps + self._set_down(truth, cup, arm, cur, turn @ cur_r, site_along, cur_r)
+
+    def _set_down(self, truth: PrivilegedTruth, cup: str, arm: str, cur: np.ndarray, upright_r: np.ndarray,
+                  site_along: float, cur_r: np.ndarray | None = None) -> list[Waypoint]:
+        """Stand the held cup on the table and let go. A cup still lying in the hand (``cur_r``) is first yawed
+        about the vertical, the hand still pointing down, then turned upright about the closing axis into
+        ``upright_r`` so yawed; it is carried, lowered and released. Turning leaves the approach axis horizontal
+        along the cup's former top, so the yaw both keeps it near the arm's radial heading (the wrist reaches it)
+        and, with the carry, keeps the lowered hand and its back-off clear of the other tableware (``hand``). Both
+        are the cheapest that do, on a grid fixed to the table (where none does, those that keep the most room), and
+        happen high enough that the lying cup passes over everything."""
+        approach = upright_r[:, 0]
+        yaw0 = math.atan2(approach[1], approach[0])
+        bottom = site_along + RIGHTING_DROP - hand.HALF_HEIGHT
+        around = hand.obstacles(truth, cup)
+        b = base_xy(arm)
+        grid = SET_DOWN_STEP * np.round(cur[:2] / SET_DOWN_STEP)
+        spots = [cur[:2]] + [grid + SET_DOWN_STEP * np.array([i, j]) for i in range(-2, 3) for j in range(-2, 3)]
+        spots = [xy for xy in spots if float(np.linalg.norm(xy - cur[:2])) <= SET_DOWN_REACH]
+        # an upright cup in a horizontal hand is not yawed: the wrist swings badly about the vertical
+        yaws = [yaw0] + ([math.radians(d) for d in range(-180, 180, 20)] if cur_r is not None else [])
+        best: tuple[tuple[bool, float], float, np.ndarray] | None = None
+        for yaw in yaws:
+            dyaw = math.remainder(yaw - yaw0, 2 * math.pi)
+            for xy in spots:
+                off_radial = abs(math.remainder(yaw - math.atan2(xy[1] - b[1], xy[0] - b[0]), 2 * math.pi))
+                if off_radial > MAX_OFF_RADIAL and dyaw != 0.0:
+                    continue
+                gap = hand.clearance(xy, yaw, BACK_OFF, bottom, around)
+                # the cost grows with the distance from the hand (a metric), so a plan made again from part-way
+                # keeps the goal it had
+                cost = abs(dyaw) / math.radians(90) + float(np.linalg.norm(xy - cur[:2])) / SET_DOWN_STEP \
+                    + max(0.0, off_radial - OFF_RADIAL) / math.radians(10) + max(0.0, -reach_margin(arm, xy)) / 0.01
+                key = (False, cost) if gap >= SET_DOWN_GAP else (True, -gap)  # nowhere clear: the most room
+                if best is None or key < best[0]:
+                    best = (key, dyaw, xy)
+        assert best is not None
+        _, dyaw, xy = best
+        yawed = rotations.axis_angle(np.array([0.0, 0.0, 1.0]), dyaw)
+        final_r = yawed @ upright_r
+        shifted = float(np.linalg.norm(xy - cur[:2])) > 1e-6
+        moved = dyaw != 0.0 or shifted
+        # turned high enough that the cup clears the table; yawed and carried, still lying, high enough that it
+        # clears the tops of the others
+        turn_z = max(cur[2], site_along + 0.05)
+        carry_z = max([turn_z] + [ob.top + CUP.top_radius + 0.01 for ob in around]) if moved else turn_z
+        wps: list[Waypoint] = []
+        r = upright_r if cur_r is None else cur_r
+        if cur[2] < carry_z - 0.005:
+            lifted = np.array([cur[0], cur[1], carry_z])
+            wps.append(self._move(cur, r, lifted, r, CLOSED, "lift", slow=True))
             cur = lifted
-        wps.append(self._move(cur, cur_r, cur, final_r, CLOSED, "turn"))
-        # let go just above the table: an upright cup lands standing, and the low hand stays clear of neighbours
+        if dyaw != 0.0:
+            wps.append(self._move(cur, r, cur, yawed @ r, CLOSED, "turn"))
+            r = yawed @ r
+        if shifted:
+            over = np.array([xy[0], xy[1], cur[2]])
+            wps.append(self._move(cur, r, over, r, CLOSED, "carry", slow=True))
+            cur = over
+        if cur[2] > turn_z + 0.005:
+            low = np.array([cur[0], cur[1], turn_z])
+            wps.append(self._move(cur, r, low, r, CLOSED, "carry", slow=True))
+            cur = low
+        # the turn swings the hand down behind the cup, into the footprint kept clear
+        if rotations.angle_between(r, final_r) > 1e-3:
+            wps.append(self._move(cur, r, cur, final_r, CLOSED, "turn"))
+        # let go just above the table: an upright cup lands standing
         down = np.array([cur[0], cur[1], site_along + RIGHTING_DROP])
         wps.append(self._move(cur, final_r, down, final_r, CLOSED, "place", slow=True))
         wps += self._release_and_lift(Waypoint(down, final_r, CLOSED, 1, "place"))

@@ -127,3 +127,11 @@ def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: Table
             env.step(a)
     assert task.large_bowl_on_plate(env.truth())
     assert env.state()[grip] > HELD_MAX_OPENING  # let go
+
+
+@pytest.mark.parametrize("seed", [1500, 1504])
+def test_righting_a_cup_leaves_the_other_standing(env: TablewareEnv, planner: ExpertPlanner, seed: int) -> None:
+    # dev seeds on which the expert, turning the cup where it lay, tipped the other cup with its gripper housing
+    result = run_expert_episode(env, "fallen", seed, planner=planner)
+    assert result.success
+    assert [s.fault for s in result.segments if s.fault in ("push", "knocked_over")] == ["push"]
