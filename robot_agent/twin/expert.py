@@ -22,8 +22,8 @@ import mink
 import mujoco
 import numpy as np
 
-from robot_agent.twin import hand, kinematics, rotations, scene, task
-from robot_agent.twin.geometry import REACH_MAX, REACH_MIN, base_xy, reach_margin
+from robot_agent.twin import grasps, hand, kinematics, rotations, scene, task
+from robot_agent.twin.geometry import base_xy
 from robot_agent.twin.tableware import CUP, CUPS, PLATE, SHAPES, Shell
 from trisystem.observation import PrivilegedTruth
 from trisystem.vocabulary import Subtask, Vocabulary
@@ -32,26 +32,14 @@ OPEN = 1.0
 CLOSED = 0.0
 HELD_MAX_OPENING = 0.9  # a gripper opened less than this, with the object between the fingers, holds it
 CARRY_CLEARANCE = 0.13  # carried object's bottom at least this high (m) above the table
-FINGERTIP_BELOW_SITE = 0.024  # fingertips reach this far past the grasp site along the approach axis
 IDLE_SAFE_Z = 0.2  # an idle arm rises to this height (m) before heading home
 IDLE_RISE = 0.012  # m per control step
 RIGHTING_DROP = 0.01  # m: a righted cup is released this high above the table
 BACK_OFF = 0.08  # m: an opened gripper backs off this far along its approach axis before it rises
-# Where a righted cup may be set down: within SET_DOWN_REACH (m) of where it lay, on a SET_DOWN_STEP grid, with the
-# hand yawed about the vertical; the hand and its back-off keep SET_DOWN_GAP (m) from the other tableware.
-SET_DOWN_STEP = 0.03
-SET_DOWN_REACH = 0.065
-SET_DOWN_GAP = 0.01
-# A righted cup leaves the hand's approach axis horizontal: one further than OFF_RADIAL (rad) from the arm's radial
-# heading strains the wrist, and a yaw never ends further than MAX_OFF_RADIAL (the IK fell short and stalled there)
-OFF_RADIAL = math.radians(30)
-MAX_OFF_RADIAL = math.radians(75)
 PARK = {"left": (-0.4, 0.2, 0.2), "right": (0.4, 0.2, 0.2)}  # where an idle arm holds an object (grasp centre, m)
 # A measured state may overshoot a joint limit this much (rad; gripper opening) and still be planned: a push in a
 # Fallen recording drove the right wrist 0.19 rad past its limit. Far beyond it is no state of this robot.
 LIMIT_SLACK = 0.5
-MISS_CUP = 0.075  # missed-grasp shift for a cup (m): beyond the finger pads' half width plus the cup radius
-MISS_BOWL = 0.055  # missed-grasp shift for a bowl (m): outward, both fingers outside the lip
 
 
 @dataclass(frozen=True)
@@ -168,45 +156,7 @@ class ExpertPlanner:
                    ) -> np.ndarray:
         """Where ``arm``'s grasp site closes on upright object ``name`` (of a bowl, the side nearer ``current``)."""
         pos, rot = _obj(truth, name)
-        return self._grasp_pose(name, pos, rot, arm, current=current)[0]
-
-    def _grasp_pose(self, name: str, pos: np.ndarray, rot: np.ndarray, arm: str, miss: bool = False,
-                    current: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Grasp site target (world) and orientation for an upright object; ``miss`` puts it beside the object
-        (a cup: behind it, clear of the 6 cm wide finger pads; a bowl: outside its lip)."""
-        shape = SHAPES[name]
-        assert isinstance(shape, Shell)
-        b = base_xy(arm)
-        if name in CUPS:
-            heading = math.atan2(pos[1] - b[1], pos[0] - b[0])
-            target = pos + rot @ np.array([0, 0, shape.height - 0.022])
-            if miss:
-                target = target - MISS_CUP * np.array([math.cos(heading), math.sin(heading), 0.0])
-            return target, rotations.top_down(heading + math.pi / 2)
-        lip_r = shape.top_radius - shape.wall / 2
-        tip_z = shape.height - shape.lip + 0.002
-        candidates = []
-        for sign in (1.0, -1.0):
-            heading = math.atan2(pos[1] - b[1], pos[0] - b[0])
-            for _ in range(3):
-                u = np.array([math.cos(heading + sign * math.pi / 2), math.sin(heading + sign * math.pi / 2), 0])
-                p = pos + lip_r * u
-                heading = math.atan2(p[1] - b[1], p[0] - b[0])
-            d = float(np.linalg.norm(p[:2] - b))
-            candidates.append((min(REACH_MAX - d, d - REACH_MIN), p, heading))
-        # either side of the bowl well inside the reach: take the one nearer the gripper, so that replanning
-        # from a new observation keeps going to the same side
-        comfortable = [c for c in candidates if c[0] > 0.04]
-        if current is not None and len(comfortable) == 2:
-            best = min(comfortable, key=lambda c: float(np.linalg.norm(c[1][:2] - current[:2])))
-        else:
-            best = max(candidates, key=lambda c: c[0])
-        _, p, heading = best
-        target = np.array([p[0], p[1], pos[2] + tip_z + FINGERTIP_BELOW_SITE])
-        if miss:
-            out = np.array([p[0] - pos[0], p[1] - pos[1], 0.0])
-            target = target + MISS_BOWL * out / np.linalg.norm(out)
-        return target, rotations.top_down(heading + math.pi / 2)
+        return grasps.grasp_pose(name, pos, rot, arm, current=current)[0]
 
     def _held(self, name: str, truth: PrivilegedTruth, g: kinematics.GraspFrame) -> bool:
         """The object is between the fingers of a (partly) closed gripper."""
@@ -250,7 +200,7 @@ class ExpertPlanner:
             return None
         held = self._held(name, truth, g)
         if not held:
-            gp, gr = self._grasp_pose(name, pos, rot, arm, miss, current=g.position)
+            gp, gr = grasps.grasp_pose(name, pos, rot, arm, miss, current=g.position)
             wps += self._approach(g, gp, gr)
             wps.append(Waypoint(gp, gr, CLOSED, cfg.close_steps, "grasp"))
             wps.append(Waypoint(gp, gr, CLOSED, cfg.settle_steps, "grasp"))
@@ -341,7 +291,7 @@ class ExpertPlanner:
                 yaw += math.pi
             gr = rotations.top_down(yaw)
             gz = max(centre[2], 0.0) + 0.008
-            gp = np.array([centre[0], centre[1], max(gz, 0.006 + FINGERTIP_BELOW_SITE)])
+            gp = np.array([centre[0], centre[1], max(gz, 0.006 + hand.FINGERTIP_BELOW_SITE)])
             wps += self._approach(g, gp, gr)
             wps.append(Waypoint(gp, gr, CLOSED, cfg.close_steps, "grasp"))
             wps.append(Waypoint(gp, gr, CLOSED, cfg.settle_steps, "grasp"))
@@ -364,32 +314,10 @@ class ExpertPlanner:
         are the cheapest that do, on a grid fixed to the table (where none does, those that keep the most room), and
         happen high enough that the lying cup passes over everything."""
         approach = upright_r[:, 0]
-        yaw0 = math.atan2(approach[1], approach[0])
-        bottom = site_along + RIGHTING_DROP - hand.HALF_HEIGHT
         around = hand.obstacles(truth, cup)
-        b = base_xy(arm)
-        grid = SET_DOWN_STEP * np.round(cur[:2] / SET_DOWN_STEP)
-        spots = [cur[:2]] + [grid + SET_DOWN_STEP * np.array([i, j]) for i in range(-2, 3) for j in range(-2, 3)]
-        spots = [xy for xy in spots if float(np.linalg.norm(xy - cur[:2])) <= SET_DOWN_REACH]
-        # an upright cup in a horizontal hand is not yawed: the wrist swings badly about the vertical
-        yaws = [yaw0] + ([math.radians(d) for d in range(-180, 180, 20)] if cur_r is not None else [])
-        best: tuple[tuple[bool, float], float, np.ndarray] | None = None
-        for yaw in yaws:
-            dyaw = math.remainder(yaw - yaw0, 2 * math.pi)
-            for xy in spots:
-                off_radial = abs(math.remainder(yaw - math.atan2(xy[1] - b[1], xy[0] - b[0]), 2 * math.pi))
-                if off_radial > MAX_OFF_RADIAL and dyaw != 0.0:
-                    continue
-                gap = hand.clearance(xy, yaw, BACK_OFF, bottom, around)
-                # the cost grows with the distance from the hand (a metric), so a plan made again from part-way
-                # keeps the goal it had
-                cost = abs(dyaw) / math.radians(90) + float(np.linalg.norm(xy - cur[:2])) / SET_DOWN_STEP \
-                    + max(0.0, off_radial - OFF_RADIAL) / math.radians(10) + max(0.0, -reach_margin(arm, xy)) / 0.01
-                key = (False, cost) if gap >= SET_DOWN_GAP else (True, -gap)  # nowhere clear: the most room
-                if best is None or key < best[0]:
-                    best = (key, dyaw, xy)
-        assert best is not None
-        _, dyaw, xy = best
+        dyaw, xy = hand.set_down_pose(around, cur[:2], math.atan2(approach[1], approach[0]), arm,
+                                      bottom=site_along + RIGHTING_DROP - hand.HALF_HEIGHT,
+                                      back_off=BACK_OFF, may_yaw=cur_r is not None)
         yawed = rotations.axis_angle(np.array([0.0, 0.0, 1.0]), dyaw)
         final_r = yawed @ upright_r
         shifted = float(np.linalg.norm(xy - cur[:2])) > 1e-6

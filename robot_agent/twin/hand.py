@@ -1,4 +1,5 @@
-"""The gripper's footprint when its approach axis lies horizontal, and how far it keeps from the other tableware.
+"""The gripper's footprint when its approach axis lies horizontal, its clearance from the other tableware, and
+where a righted cup is set down so that the footprint keeps clear.
 
 Righting a fallen cup turns the gripper about its closing axis until the approach axis is horizontal. The housing
 behind the fingers, 15 cm wide along the closing axis, then hangs at the cup's height behind the cup, and backing
@@ -15,15 +16,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_agent.twin import task
-from robot_agent.twin.geometry import up_axis
+from robot_agent.twin.geometry import base_xy, reach_margin, up_axis
 from robot_agent.twin.tableware import OBJECTS, SHAPES, Plate
 from trisystem.observation import PrivilegedTruth
 
-FRONT = 0.03  # the fingertips' reach past the grasp site (m)
+FINGERTIP_BELOW_SITE = 0.024  # m: the fingertips reach this far past the grasp site along the approach axis
+FRONT = 0.03  # the fingertips' reach past the grasp site, with the pads' rounding (m)
 BACK = 0.153  # the housing's rear edge behind the grasp site
 HALF_WIDTH = 0.075  # the housing's half width along the closing axis
 HALF_HEIGHT = 0.046  # the hand's half extent along its third axis, vertical when the approach is horizontal
 RESTING_Z = 0.05  # an object's frame below this height (m) rests on the table or in another one
+# Where a righted cup may be set down: within SET_DOWN_REACH (m) of where it lay, on a SET_DOWN_STEP grid, with the
+# hand yawed about the vertical; the hand and its back-off keep SET_DOWN_GAP (m) from the other tableware.
+SET_DOWN_STEP = 0.03
+SET_DOWN_REACH = 0.065
+SET_DOWN_GAP = 0.01
+# A righted cup leaves the hand's approach axis horizontal: one further than OFF_RADIAL (rad) from the arm's radial
+# heading strains the wrist, and a yaw never ends further than MAX_OFF_RADIAL (the IK fell short and stalled there)
+OFF_RADIAL = math.radians(30)
+MAX_OFF_RADIAL = math.radians(75)
 
 
 @dataclass(frozen=True)
@@ -77,3 +88,34 @@ def clearance(site_xy: np.ndarray, approach_yaw: float, back_off: float, bottom:
         gap = min(gap, math.hypot(da, dc) - ob.radius)
     return gap
 
+
+
+def set_down_pose(around: list[Obstacle], xy0: np.ndarray, yaw0: float, arm: str, bottom: float, back_off: float,
+                  may_yaw: bool = True) -> tuple[float, np.ndarray]:
+    """(yaw about the vertical, table point) for setting down a righted cup whose hand, approach axis horizontal
+    at heading ``yaw0``, is at ``xy0``: the cheapest pose whose footprint keeps SET_DOWN_GAP from ``around``; where
+    none does, the one with the most room. ``may_yaw`` False keeps the heading (an upright cup in a horizontal
+    hand: the wrist swings badly about the vertical)."""
+    xy0 = np.asarray(xy0, dtype=float)[:2]
+    b = base_xy(arm)
+    grid = SET_DOWN_STEP * np.round(xy0 / SET_DOWN_STEP)
+    spots = [xy0] + [grid + SET_DOWN_STEP * np.array([i, j]) for i in range(-2, 3) for j in range(-2, 3)]
+    spots = [xy for xy in spots if float(np.linalg.norm(xy - xy0)) <= SET_DOWN_REACH]
+    yaws = [yaw0] + ([math.radians(d) for d in range(-180, 180, 20)] if may_yaw else [])
+    best: tuple[tuple[bool, float], float, np.ndarray] | None = None
+    for yaw in yaws:
+        dyaw = math.remainder(yaw - yaw0, 2 * math.pi)
+        for xy in spots:
+            off_radial = abs(math.remainder(yaw - math.atan2(xy[1] - b[1], xy[0] - b[0]), 2 * math.pi))
+            if off_radial > MAX_OFF_RADIAL and dyaw != 0.0:
+                continue
+            gap = clearance(xy, yaw, back_off, bottom, around)
+            # the cost grows with the distance from the hand (a metric), so a plan made again from part-way keeps
+            # the goal it had
+            cost = abs(dyaw) / math.radians(90) + float(np.linalg.norm(xy - xy0)) / SET_DOWN_STEP \
+                + max(0.0, off_radial - OFF_RADIAL) / math.radians(10) + max(0.0, -reach_margin(arm, xy)) / 0.01
+            key = (False, cost) if gap >= SET_DOWN_GAP else (True, -gap)
+            if best is None or key < best[0]:
+                best = (key, dyaw, xy)
+    assert best is not None  # yaw0 at xy0 is always tried
+    return best[1], best[2]

@@ -16,12 +16,12 @@ import numpy as np
 
 from robot_agent.twin import rotations
 from robot_agent.twin.geometry import base_xy
+from robot_agent.twin.hand import FINGERTIP_BELOW_SITE
 from robot_agent.twin.reach import Reacher
 from robot_agent.twin.tidy_desk import BagMesh, BottleShape
 
 OPEN = 1.0
 CLOSED = 0.0
-FINGERTIP_BELOW_SITE = 0.024  # m, as in the tableware expert
 OPEN_INSET = 0.03  # m inside the top layer's edge
 OPEN_TIP_Z = 0.002  # m: fingertips just above the desk, pressing on the film
 OPEN_LIFT = 0.09  # m
