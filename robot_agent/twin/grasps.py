@@ -54,4 +54,3 @@ def grasp_pose(name: str, pos: np.ndarray, rot: np.ndarray, arm: str, miss: bool
         out = np.array([p[0] - pos[0], p[1] - pos[1], 0.0])
         target = target + MISS_BOWL * out / np.linalg.norm(out)
     return target, rotations.top_down(heading + math.pi / 2)
-

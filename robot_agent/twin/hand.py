@@ -17,7 +17,7 @@ import numpy as np
 
 from robot_agent.twin import task
 from robot_agent.twin.geometry import base_xy, reach_margin, up_axis
-from robot_agent.twin.tableware import OBJECTS, SHAPES, Plate
+from robot_agent.twin.tableware import OBJECTS, footprint_radius, height
 from trisystem.observation import PrivilegedTruth
 
 FINGERTIP_BELOW_SITE = 0.024  # m: the fingertips reach this far past the grasp site along the approach axis
@@ -50,23 +50,18 @@ class Obstacle:
 def obstacles(truth: PrivilegedTruth, skip: str) -> list[Obstacle]:
     """Every object but ``skip`` that rests on the table (or on another) as a disc: an upright one by its widest
     radius, a fallen one by the disc around its length. One in the air is in a hand, and moves on."""
+    fallen = set(task.fallen_objects(truth))
     out = []
     for name in OBJECTS:
-        if name == skip:
-            continue
         pose = truth.pose(name)
         pos = np.asarray(pose.position, dtype=float)
-        if pos[2] > RESTING_Z:
+        if name == skip or pos[2] > RESTING_Z:
             continue
-        shape = SHAPES[name]
-        if isinstance(shape, Plate):
-            out.append(Obstacle(name, pos[:2], shape.radius, pos[2] + shape.thickness))
-            continue
-        if task.tilt_of(pose.quaternion) > task.FALLEN_TILT:
-            centre = pos + 0.5 * shape.height * up_axis(np.asarray(pose.quaternion, dtype=float))
-            out.append(Obstacle(name, centre[:2], 0.5 * shape.height, centre[2] + shape.top_radius))
+        if name in fallen:
+            centre = pos + 0.5 * height(name) * up_axis(np.asarray(pose.quaternion, dtype=float))
+            out.append(Obstacle(name, centre[:2], 0.5 * height(name), centre[2] + footprint_radius(name)))
         else:
-            out.append(Obstacle(name, pos[:2], shape.top_radius, pos[2] + shape.height))
+            out.append(Obstacle(name, pos[:2], footprint_radius(name), pos[2] + height(name)))
     return out
 
 
@@ -87,7 +82,6 @@ def clearance(site_xy: np.ndarray, approach_yaw: float, back_off: float, bottom:
         dc = max(abs(across) - HALF_WIDTH, 0.0)
         gap = min(gap, math.hypot(da, dc) - ob.radius)
     return gap
-
 
 
 def set_down_pose(around: list[Obstacle], xy0: np.ndarray, yaw0: float, arm: str, bottom: float, back_off: float,
