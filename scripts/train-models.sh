@@ -93,12 +93,12 @@ stage_cerebellum() {  # the Tri/Dual policy (subtask prompts) and the Single bas
     --manifest models/MANIFEST.json
 }
 
-stage_brain() {  # the learned Brain on the paper set's auto labels and the parked-arms parts (`park`), scored
-  # against the twin's truth held out
+stage_brain() {  # the learned Brain on the paper set's auto labels, the parked-arms parts (`park`) and the
+  # late-righting parts (`late`), scored against the twin's truth held out
   # exported under tiny-dev until the accuracy goal is met: a checkpoint in models/brain/tiny becomes the default
   local out=${BRAIN_OUT:-models/brain/tiny-dev}
-  $T brain train --data "$PAPER/a" "$PAPER/b" "$PAPER/e" "$PAPER/f" --out "$DATA/brain/tiny" --epochs 4 --seed 0 \
-    --threads 2 --cache "$DATA/brain-cache"
+  $T brain train --data "$PAPER/a" "$PAPER/b" "$PAPER/e" "$PAPER/f" "$PAPER/g" "$PAPER/h" \
+    --out "$DATA/brain/tiny" --epochs 4 --seed 0 --threads 2 --cache "$DATA/brain-cache"
   held_out_sets  # the Brain's: seeds 1100-1107; Left cup apart (out of distribution)
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval" --source gt --json "$DATA/brain/eval.json"
   $T brain eval --checkpoint "$DATA/brain/tiny" --data "$DATA/brain-eval-left" --source gt \
@@ -143,7 +143,7 @@ stage_park() {  # the Brain's extra data: arms parked at home after some complet
   for p in e f; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
   wait
 }
-stage_late() {  # an experiment: cups knocked beside a subtask lie until it is done (twin collect --late-right)
+stage_late() {  # the Brain's extra data: cups knocked beside a subtask lie until it is done (twin collect --late-right)
   # Fallen seeds 320-349, faults 0.3 as in a, b, split between the two recorders: parts g and h, for the Brain.
   extra_part g "--late-right 1.0 --batch 8" fallen 320 15 2> "$PAPER/collect-g.log" &
   extra_part h "--late-right 1.0 --batch 8" fallen 335 15 2> "$PAPER/collect-h.log" &
@@ -168,7 +168,7 @@ case "${1:-all}" in
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
   all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_park
-    stage_brain ;;
+    stage_late; stage_brain ;;
   *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|late|annotation|data|cerebellum|brain|all]" >&2
     exit 2 ;;
 esac

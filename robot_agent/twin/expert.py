@@ -51,7 +51,7 @@ class ExpertConfig:
     turn_speed: float = 1.2  # rad/s of gripper reorientation (slower turns give a held cup more time to creep)
     close_steps: int = 8  # control steps to close the gripper
     settle_steps: int = 4
-    open_steps: int = 6
+    open_steps: int = 8  # smoothstep peaks at 1.5 / steps a step: 8 keeps it under the gripper's top speed
     home_speed: float = 1.2  # rad/s joint-space return to home
     ik_iterations: int = 2
 
@@ -99,7 +99,11 @@ class ExpertPlanner:
         self.frame_tasks = {arm: mink.FrameTask(f"{arm}_grasp", "site", position_cost=1.0, orientation_cost=0.3,
                                                 lm_damping=1e-3) for arm in scene.ARMS}
         self.posture = mink.PostureTask(self.model, cost=1e-3)
-        self.limits = [mink.ConfigurationLimit(self.model)]
+        # each control step integrates ik_iterations solutions: together they stay within the robot's top joint
+        # speed, so the IK turns the wrist the way the robot can instead of flipping it through a singularity
+        top = {f"vx300s_{arm}/{j}": float(scene.MAX_SPEED[7 * k + i]) / self.config.ik_iterations
+               for k, arm in enumerate(scene.ARMS) for i, j in enumerate(scene.ARM_JOINTS)}
+        self.limits = [mink.ConfigurationLimit(self.model), mink.VelocityLimit(self.model, top)]
         self.dt = 1.0 / scene.CONTROL_HZ
         self.home = scene.HOME.copy()
         self._lower, self._upper = scene.arm_limits(self.model)
@@ -127,6 +131,9 @@ class ExpertPlanner:
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         horizon = int(horizon)
+        # a pose a push drove past a limit (within the slack) is planned from the nearest inside: the IK, held to
+        # the robot's speed, could not bring it back in one step
+        state = np.clip(state, self._lower, self._upper)
         letting_go = self._holding_placed(state, truth)
         if subtask == self.vocab.terminal:
             return self._go_home(state, None, horizon, "done", letting_go)

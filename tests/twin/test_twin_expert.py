@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from robot_agent.twin import scene, task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.episode import StepRecord, run_expert_episode
-from robot_agent.twin.expert import ExpertPlanner
+from robot_agent.twin.expert import ExpertPlanner, Plan
 from robot_agent.twin.scenarios import SCENARIOS
 from trisystem.progress import N_STAG
 from trisystem.vocabulary import Vocabulary
@@ -135,3 +136,25 @@ def test_righting_a_cup_leaves_the_other_standing(env: TablewareEnv, planner: Ex
     result = run_expert_episode(env, "fallen", seed, planner=planner)
     assert result.success
     assert [s.fault for s in result.segments if s.fault in ("push", "knocked_over")] == ["push"]
+
+
+class _RecordingPlanner(ExpertPlanner):
+    """The expert, keeping every chunk it plans."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.chunks: list[np.ndarray] = []
+
+    def plan(self, *args: Any, **kwargs: Any) -> Plan:
+        plan = super().plan(*args, **kwargs)
+        self.chunks.append(plan.actions)
+        return plan
+
+
+def test_a_righting_keeps_within_the_robots_top_joint_speed(env: TablewareEnv) -> None:
+    # Turning the cup passes the wrist near its singularity, where an unlimited IK flips forearm roll and wrist
+    # rotate in one step; the robot's safety filter would clamp that, so it would not do what the demonstration shows.
+    planner = _RecordingPlanner()
+    assert run_expert_episode(env, "fallen", 1501, planner=planner).success
+    top = env.spec.max_speed / env.spec.control_hz + 1e-6
+    assert all((np.abs(np.diff(chunk, axis=0)) <= top).all() for chunk in planner.chunks)
