@@ -134,7 +134,8 @@ class ExpertPlanner:
         # a pose a push drove past a limit (within the slack) is planned from the nearest inside: the IK, held to
         # the robot's speed, could not bring it back in one step
         state = np.clip(state, self._lower, self._upper)
-        letting_go = self._holding_placed(state, truth)
+        moves_cups = subtask != self.vocab.terminal and self.vocab.base_of(subtask).object == "cup"
+        letting_go = self._holding_placed(state, truth, righted=not moves_cups)
         if subtask == self.vocab.terminal:
             return self._go_home(state, None, horizon, "done", letting_go)
         sub = self.vocab.get(subtask)
@@ -431,11 +432,15 @@ class ExpertPlanner:
         return {a: 0.05 < float(state[7 * k + 6]) < HELD_MAX_OPENING and a not in letting_go
                 for k, a in enumerate(scene.ARMS)}
 
-    def _holding_placed(self, state: np.ndarray, truth: PrivilegedTruth) -> frozenset[str]:
-        """Arms still closed on an object whose goal already holds. A Critic may call a subtask done the moment the
-        object rests in place, before the release; carrying it on to the parking spot would undo the goal, so
-        such an arm opens where it is (and keeps still while it opens) instead."""
+    def _holding_placed(self, state: np.ndarray, truth: PrivilegedTruth, righted: bool) -> frozenset[str]:
+        """Arms still closed on an object whose goal already holds, and with ``righted`` (a subtask that moves no
+        cup) on a cup standing on the table. A Critic may call a subtask done the moment the object rests in
+        place, before the release; carrying it on to the parking spot would undo the goal, so such an arm opens
+        where it is (and keeps still while it opens) instead."""
         placed = [n for obj, ok in task.goal_checks(truth).items() if ok for n in task.goal_objects(obj)]
+        if righted:
+            placed += [c for c in CUPS if _obj(truth, c)[0][2] < 2 * RIGHTING_DROP
+                       and task.tilt_of(truth.pose(c).quaternion) <= task.UPRIGHT_TILT]
         return frozenset(a for n in placed if (a := task.holding_arm(truth, state, [n])) is not None)
 
     def _execute(self, state: np.ndarray, arm: str, wps: list[Waypoint], horizon: int,

@@ -130,6 +130,46 @@ def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: Table
     assert env.state()[grip] > HELD_MAX_OPENING  # let go
 
 
+def test_a_righted_cup_still_gripped_is_let_go_not_carried_off(env: TablewareEnv, planner: ExpertPlanner,
+                                                                vocab: Vocabulary) -> None:
+    """A Critic may call the righting done once the cup stands, before the release; the next subtask's plan must
+    open that gripper where it is, not carry the cup to the parking spot (it dragged it 10 cm and tipped it)."""
+    from robot_agent.twin.expert import HELD_MAX_OPENING
+
+    right = next(s.text for s in vocab.subtasks if s.recovery)
+    large = vocab.subtasks[0].text
+    env.reset("fallen", 1500)
+    for _ in range(400):  # until the push has knocked the cup over
+        env.step(env.state())
+        if task.fallen_objects(env.truth()):
+            break
+    (cup,) = task.fallen_objects(env.truth())
+    grip = 7 * scene.ARMS.index(task.subtask_arm(vocab.get(right), env.truth(), env.state())) + 6
+
+    def righted_but_gripped() -> bool:
+        pose = env.truth().pose(cup)
+        return (task.tilt_of(pose.quaternion) <= task.UPRIGHT_TILT and pose.position[2] < 0.02
+                and env.state()[grip] < HELD_MAX_OPENING)
+
+    def righting_plan() -> Iterator[np.ndarray]:
+        while True:
+            yield from planner.plan_chunk(env.state(), env.truth(), right, 10)
+
+    for a in itertools.islice(righting_plan(), 800):  # stopped at the first tick the Critic could call it done
+        env.step(a)
+        if righted_but_gripped():
+            break
+    assert righted_but_gripped()
+    where = np.array(env.truth().pose(cup).position[:2])
+    for _ in range(6):
+        for a in planner.plan_chunk(env.state(), env.truth(), large, 25):
+            env.step(a)
+    pose = env.truth().pose(cup)
+    assert task.tilt_of(pose.quaternion) <= task.UPRIGHT_TILT
+    assert np.linalg.norm(np.array(pose.position[:2]) - where) < 0.01
+    assert env.state()[grip] > HELD_MAX_OPENING  # let go
+
+
 @pytest.mark.parametrize("seed", [1500, 1504])
 def test_righting_a_cup_leaves_the_other_standing(env: TablewareEnv, planner: ExpertPlanner, seed: int) -> None:
     # dev seeds on which the expert, turning the cup where it lay, tipped the other cup with its gripper housing
