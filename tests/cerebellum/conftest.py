@@ -11,12 +11,12 @@ from trisystem import cli
 
 @pytest.fixture(scope="session")
 def demonstrations(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Three Ordered episodes (seeds 1-3, faults 0.5) long enough for the large bowl to be placed, then cut in the
+    """Three Ordered episodes (seeds 2-4, faults 0.5) long enough for the large bowl to be placed, then cut in the
     small bowl's attempt (recorded as timed out). Seed 2's large bowl is dropped (an accident, then a retry cut by
-    the end): a trainer keeps seeds 1 and 3's large bowl only, and the split at 0.34 validates on seed 3. About 20 s
+    the end): a trainer keeps seeds 3 and 4's large bowl only, and the split at 0.34 validates on seed 4. About 20 s
     to record."""
     out = tmp_path_factory.mktemp("demonstrations") / "ds"
-    assert cli.main(["twin", "collect", "--scenario", "ordered", "--seed-start", "1", "--episodes", "3",
+    assert cli.main(["twin", "collect", "--scenario", "ordered", "--seed-start", "2", "--episodes", "3",
                      "--max-steps", "170", "--faults", "0.5", "--out", str(out), "--no-progress"]) == 0
     return out
 
