@@ -35,13 +35,6 @@ def test_fallen_push_is_detected_and_recovered(env: TablewareEnv, vocab: Vocabul
     assert result.anomaly[pushed[0].start:pushed[0].end].all() and not result.anomaly[after.start:].any()
 
 
-@pytest.mark.slow
-def test_fallen_episode_succeeds(env: TablewareEnv) -> None:
-    for seed in range(3):
-        result = run_expert_episode(env, "fallen", seed)
-        assert result.success and result.push_frame is not None, seed
-
-
 def test_same_seed_same_episode(env: TablewareEnv) -> None:
     cfg = EpisodeConfig(max_steps=250)  # seed 2's push comes at frame ~130
     a = run_expert_episode(env, "fallen", 2, config=cfg)

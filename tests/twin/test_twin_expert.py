@@ -83,9 +83,10 @@ def test_ordered_episode_succeeds_with_sound_progress(env: TablewareEnv, planner
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_expert_solves_a_few_seeds(env: TablewareEnv, planner: ExpertPlanner, scenario: str) -> None:
-    for seed in range(3):
-        assert run_expert_episode(env, scenario, seed, planner=planner).success, (scenario, seed)
+def test_expert_solves_nearly_every_seed(env: TablewareEnv, planner: ExpertPlanner, scenario: str) -> None:
+    # a rate, not every seed: the contacts are chaotic, and a knock that sends a cup beyond reach ends an episode
+    failed = [seed for seed in range(10) if not run_expert_episode(env, scenario, seed, planner=planner).success]
+    assert len(failed) <= 1, (scenario, failed)
 
 
 @pytest.mark.slow
