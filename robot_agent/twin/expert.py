@@ -10,7 +10,9 @@ outside) at the side where the gripper's closing axis is radial to the bowl; a f
 above, then lifted and turned about the closing axis until it stands, set down and released. Turning leaves the
 hand's wide housing hanging low behind the cup, so before the turn the lying cup is yawed and carried a few cm
 until that footprint (``hand``) clears the other tableware. The arm is the one
-named by an arm-explicit subtask, else chosen by reachability (``task.subtask_arm``).
+named by an arm-explicit subtask, else chosen by reachability (``task.subtask_arm``). Within a chunk no joint
+moves faster than the robot's top speed, which the agent's safety filter enforces: the robot executes what the
+recorded demonstrations show.
 """
 
 from __future__ import annotations
