@@ -15,10 +15,9 @@ T=.venv/bin/trisystem
 DATA=${DATA:-data/models}
 export MUJOCO_GL=egl
 
-collect() {  # collect DIR SCENARIO SEED FAULTS: one episode, appended (the dataset is complete after every call)
-  local app=""
-  [ -f "$1/meta/info.json" ] && app="--append"
-  $T twin collect --scenario "$2" --episodes 1 --seed-start "$3" --faults "$4" --out "$1" $app --no-progress
+collect() {  # collect DIR SCENARIO SEED FAULTS: one episode, appended unless DIR holds it (the dataset is complete
+  # after every call, so a killed stage run again records only what is missing)
+  $T twin collect --scenario "$2" --episodes 1 --seed-start "$3" --faults "$4" --out "$1" --resume --no-progress
 }
 recorder() {  # recorder DIR SEED...: every scenario for each seed, plus a second Fallen layout (the <aci> examples)
   local dir=$1; shift
