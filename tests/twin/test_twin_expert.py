@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -12,7 +12,7 @@ import pytest
 from robot_agent.twin import scene, task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.episode import StepRecord, run_expert_episode
-from robot_agent.twin.expert import ExpertPlanner, Plan
+from robot_agent.twin.expert import HELD_MAX_OPENING, ExpertPlanner, Plan
 from robot_agent.twin.scenarios import SCENARIOS
 from trisystem.progress import N_STAG
 from trisystem.vocabulary import Vocabulary
@@ -100,12 +100,31 @@ def test_arm_explicit_subtasks_are_served_by_the_named_arm(env: TablewareEnv, pl
     assert all(vocab.get(s.subtask).arm for s in result.segments)
 
 
+def _run_until(env: TablewareEnv, planner: ExpertPlanner, subtask: str, done: Callable[[], bool],
+               steps: int) -> None:
+    """Execute ``subtask`` in chunks of 10, stopped at the first tick ``done`` holds (at most ``steps`` ticks)."""
+
+    def plan() -> Iterator[np.ndarray]:
+        while True:
+            yield from planner.plan_chunk(env.state(), env.truth(), subtask, 10)
+
+    for a in itertools.islice(plan(), steps):
+        env.step(a)
+        if done():
+            return
+
+
+def _run_chunks(env: TablewareEnv, planner: ExpertPlanner, subtask: str, chunks: int) -> None:
+    """Execute ``chunks`` chunks of 25 of ``subtask``."""
+    for _ in range(chunks):
+        for a in planner.plan_chunk(env.state(), env.truth(), subtask, 25):
+            env.step(a)
+
+
 def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: TablewareEnv, planner: ExpertPlanner,
                                                                       vocab: Vocabulary) -> None:
     """A Critic may call the large bowl done once it rests on the plate, before the release; the next subtask's
     plan (here served by the other arm) must open that gripper in place, not park the bowl off the plate."""
-    from robot_agent.twin.expert import HELD_MAX_OPENING
-
     large, small = (s.text for s in vocab.subtasks[:2])
     env.reset("scattered", 1)
     arm = task.subtask_arm(vocab.get(large), env.truth(), env.state())
@@ -114,19 +133,10 @@ def test_an_object_placed_but_still_gripped_is_let_go_not_carried_off(env: Table
     def placed_but_gripped() -> bool:
         return task.large_bowl_on_plate(env.truth()) and env.state()[grip] < HELD_MAX_OPENING
 
-    def large_bowl_plan() -> Iterator[np.ndarray]:
-        while True:
-            yield from planner.plan_chunk(env.state(), env.truth(), large, 10)
-
-    for a in itertools.islice(large_bowl_plan(), 600):  # stopped at the first tick the Critic could call it done
-        env.step(a)
-        if placed_but_gripped():
-            break
+    _run_until(env, planner, large, placed_but_gripped, 600)  # the first tick the Critic could call it done
     assert placed_but_gripped()
     assert task.subtask_arm(vocab.get(small), env.truth(), env.state()) != arm  # the other arm takes over
-    for _ in range(4):
-        for a in planner.plan_chunk(env.state(), env.truth(), small, 25):
-            env.step(a)
+    _run_chunks(env, planner, small, 4)
     assert task.large_bowl_on_plate(env.truth())
     assert env.state()[grip] > HELD_MAX_OPENING  # let go
 
@@ -135,8 +145,6 @@ def test_a_righted_cup_still_gripped_is_let_go_not_carried_off(env: TablewareEnv
                                                                 vocab: Vocabulary) -> None:
     """A Critic may call the righting done once the cup stands, before the release; the next subtask's plan must
     open that gripper where it is, not carry the cup to the parking spot (it dragged it 10 cm and tipped it)."""
-    from robot_agent.twin.expert import HELD_MAX_OPENING
-
     right = next(s.text for s in vocab.subtasks if s.recovery)
     large = vocab.subtasks[0].text
     env.reset("fallen", 1500)
@@ -152,19 +160,10 @@ def test_a_righted_cup_still_gripped_is_let_go_not_carried_off(env: TablewareEnv
         return (task.tilt_of(pose.quaternion) <= task.UPRIGHT_TILT and pose.position[2] < 0.02
                 and env.state()[grip] < HELD_MAX_OPENING)
 
-    def righting_plan() -> Iterator[np.ndarray]:
-        while True:
-            yield from planner.plan_chunk(env.state(), env.truth(), right, 10)
-
-    for a in itertools.islice(righting_plan(), 800):  # stopped at the first tick the Critic could call it done
-        env.step(a)
-        if righted_but_gripped():
-            break
+    _run_until(env, planner, right, righted_but_gripped, 800)  # the first tick the Critic could call it done
     assert righted_but_gripped()
     where = np.array(env.truth().pose(cup).position[:2])
-    for _ in range(6):
-        for a in planner.plan_chunk(env.state(), env.truth(), large, 25):
-            env.step(a)
+    _run_chunks(env, planner, large, 6)
     pose = env.truth().pose(cup)
     assert task.tilt_of(pose.quaternion) <= task.UPRIGHT_TILT
     assert np.linalg.norm(np.array(pose.position[:2]) - where) < 0.01
