@@ -5,9 +5,10 @@
 # `annotation`, `data` (the paper-size set, scripts/collect-data.sh), `cerebellum` (the flow policy on that set, and
 # the Single baseline's), `brain`, or `all` (default), in that order; `critic-paper` (the Critic on the paper set, an
 # experiment that does not replace the committed one; services/critic/learned/README.md), `takeover` (recoveries
-# from the dev policy's states, services/cerebellum/README.md) and `late` (knocked cups righted after the subtask
-# beside them, for the Brain; services/brain/README.md) run only when named; `park` (arms parked mid-task, the
-# Brain's parts e and f) runs in `all` before `brain`.
+# from the dev policy's states, services/cerebellum/README.md) and `stall` (attempts cut short by a reset to home,
+# the Brain's parts i and j; services/brain/README.md) run only when named; `park` (arms parked mid-task, the
+# Brain's parts e and f) and `late` (knocked cups righted after the subtask beside them, parts g and h) run in `all`
+# before `brain`.
 # Hours of CPU on 2 cores: collection runs two recorders side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -154,6 +155,14 @@ stage_annotation() {
   $T annotate train --data "$DATA/train_a" --data "$DATA/train_b" --out models/annotation/retrieval
   $T annotate eval --data "$DATA/eval" --model models/annotation/retrieval --json models/annotation/retrieval/eval.json
 }
+stage_stall() {  # the Brain's extra data: attempts cut short by a reset to home, parked, resumed (twin collect
+  # --stall), parts i and j; Ordered, Scattered and Fallen seeds 350-364, faults 0.3, split between two recorders
+  extra_part i "--stall 0.5 --batch 8" ordered 350 15 fallen 350 8 2> "$PAPER/collect-i.log" &
+  extra_part j "--stall 0.5 --batch 8" scattered 350 15 fallen 358 7 2> "$PAPER/collect-j.log" &
+  wait
+  for p in i j; do $T annotate run --data "$PAPER/$p" 2> "$PAPER/annotate-$p.log" & done
+  wait
+}
 
 case "${1:-all}" in
   collect) stage_collect ;;
@@ -162,13 +171,14 @@ case "${1:-all}" in
   takeover) stage_takeover ;;
   park) stage_park ;;
   late) stage_late ;;
+  stall) stage_stall ;;
   annotation) stage_annotation ;;
   data) bash scripts/collect-data.sh ;;
   cerebellum) stage_cerebellum ;;
   brain) stage_brain ;;
   all) stage_collect; stage_critic; stage_annotation; bash scripts/collect-data.sh; stage_cerebellum; stage_park
     stage_late; stage_brain ;;
-  *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|late|annotation|data|cerebellum|brain|all]" >&2
+  *) echo "usage: $0 [collect|critic|critic-paper|takeover|park|late|stall|annotation|data|cerebellum|brain|all]" >&2
     exit 2 ;;
 esac
 echo "done: update models/MANIFEST.json with the new sha256 and metrics"

@@ -81,7 +81,7 @@ def _episode_config(args: argparse.Namespace) -> EpisodeConfig:
     park_frames = getattr(args, "park_frames", None)
     given = {"max_steps": args.max_steps, "park_rate": getattr(args, "park", None),
              "park_frames": tuple(park_frames) if park_frames is not None else None,
-             "late_right_rate": getattr(args, "late_right", None)}
+             "late_right_rate": getattr(args, "late_right", None), "stall_rate": getattr(args, "stall", None)}
     return EpisodeConfig(**{k: v for k, v in given.items() if v is not None})
 
 
@@ -202,8 +202,8 @@ def collect(out: Path, scenarios: tuple[str, ...], episodes: int, seed_start: in
     closed every ``batch`` episodes, and each batch's episodes share files. ``resume`` skips the (scenario, seed)
     pairs the dataset already holds and appends the rest. With ``takeover``, the Cerebellum server it names drives
     the start of some first attempts (``robot_agent.twin.takeover``). ``config`` (``EpisodeConfig``) sets the
-    limits, parked arms before some attempts after a completion (frames labelled ``park``) and cups knocked over
-    beside the running subtask left lying until it is done.
+    limits, parked arms before some attempts after a completion or partway through one (stalls; frames labelled
+    ``park``) and cups knocked over beside the running subtask left lying until it is done.
     """
     from tqdm import tqdm
 
@@ -350,6 +350,9 @@ def register(parser: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--late-right", type=_rate, default=0.0, metavar="RATE",
                    help="share of cups knocked over beside the running subtask that lie until it is done and are "
                         "righted after it, not at once (frames keep their fault label; default off)")
+    p.add_argument("--stall", type=_rate, default=0.0, metavar="RATE",
+                   help="share of attempts cut short partway by a reset to home (the runtime's stagnation reset), "
+                        "parked for --park-frames and then resumed (frames labelled 'park'; default off)")
     p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("render", help="mp4 and contact sheet of one expert episode",

@@ -12,7 +12,11 @@ follows a completion may start with both arms driven home for a while (fault kin
 reset leaves, some goals done and nothing moving, which demonstrations otherwise show only at the start. With
 ``EpisodeConfig.late_right_rate``, a cup knocked over beside the running subtask may be left lying until that
 subtask is done, and righted after it: the paper's Brain rights it "at the latest by the end of the current
-subtask", and a runtime whose Critic missed the fall asks the Brain only at the completion.
+subtask", and a runtime whose Critic missed the fall asks the Brain only at the completion. With
+``EpisodeConfig.stall_rate``, an attempt may be cut short partway by the runtime's stagnation reset (the arms driven
+home as ``TwinRobot.reset_to_home`` drives them, letting go of what they hold), parked there a while (fault kind
+``park``) and then resumed: the scene the Brain is asked about after a stagnation reset, the running subtask still
+to do.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from robot_agent.twin import task
 from robot_agent.twin.env import TablewareEnv
 from robot_agent.twin.expert import ExpertPlanner
 from robot_agent.twin.faults import NO_FAULT, FaultConfig, check_frames, check_rate, draw_fault, draw_frames
+from robot_agent.twin.robot import reset_path
 from robot_agent.twin.takeover import PolicyDriver
 from trisystem import vocabulary
 from trisystem.dataset.columns import KNOCK_FAULTS, PARK_FAULT, POLICY_FAULT
@@ -103,11 +108,15 @@ class EpisodeConfig:
     park_rate: float = 0.0  # probability that an attempt after a completion starts with the arms parked
     park_frames: tuple[int, int] = (20, 60)  # how long they stay parked, drawn in [lo, hi]
     late_right_rate: float = 0.0  # probability that a cup knocked over beside the subtask lies until it is done
+    stall_rate: float = 0.0  # probability that an attempt is reset to home partway, parked, then resumed
+    stall_after: tuple[int, int] = (20, 120)  # frames into the attempt at which the reset starts, drawn in [lo, hi]
 
     def __post_init__(self) -> None:
         check_rate("park_rate", self.park_rate)
         check_frames("park_frames", self.park_frames)
         check_rate("late_right_rate", self.late_right_rate)
+        check_rate("stall_rate", self.stall_rate)
+        check_frames("stall_after", self.stall_after)
 
 
 class _Attempt:
@@ -123,6 +132,7 @@ class _Attempt:
         self.dropped = False
         self.fallen_before: set[str] = set()  # objects already down when the attempt began
         self.late = False  # a cup fell beside it and the attempt goes on to its completion
+        self.stall_at: int | None = None  # frame at which a stagnation reset cuts it short, then it resumes
 
 
 def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: FaultConfig | None = None,
@@ -134,7 +144,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
     Faults (when ``faults`` is given) are drawn from a generator seeded by (seed, scenario), so the same call
     gives the same episode. With a ``driver``, a fault-free first attempt may start under the learned policy it
     asks (``takeover``), drawn from a generator of its own, so the other draws are those of a run without one;
-    parking and late righting draw from their own too.
+    parking, late righting and stalls draw from their own too.
     ``on_step`` gets a ``StepRecord`` per control step (frames present when the env renders), so a recorder can
     stream video without holding the episode in memory.
     """
@@ -146,6 +156,7 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
     takeover_rng = np.random.default_rng([int(seed), 104729, len(scenario)])
     park_rng = np.random.default_rng([int(seed), 1299709, len(scenario)])
     late_rng = np.random.default_rng([int(seed), 15485863, len(scenario)])
+    stall_rng = np.random.default_rng([int(seed), 32452843, len(scenario)])
     env.reset(scenario, seed)
 
     labels: list[str] = []
@@ -219,6 +230,20 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                     break
         return now is None
 
+    def stall(truth: PrivilegedTruth) -> bool:
+        """The runtime's stagnation reset in the middle of the attempt: the arms driven home, then parked a while,
+        every frame labelled ``park``; True when the attempt ended meanwhile (a let-go object fell over)."""
+        path = reset_path(env.state(), env.spec.home, env.spec.max_speed, env.spec.control_hz)
+        hold = draw_frames(cfg.park_frames, stall_rng)
+        for target in [*path, *([env.spec.home] * hold)]:
+            if frame >= cfg.max_steps:
+                break
+            after = execute(env.state(), truth, np.asarray(target, dtype=np.float64), PARK_FAULT)
+            if after is None:
+                return True
+            truth = after
+        return False
+
     def policy_chunk(policy: PolicyDriver, subtask: str,
                      _: PrivilegedTruth) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The learned policy's next chunk, up to the actions executed before the next request, and its images."""
@@ -248,6 +273,8 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
             attempt.hesitation_at = frame + int(rng.integers(5, 60))
             attempt.hesitation_left = draw_frames(faults.hesitation_frames if faults else (10, 30), rng)
         attempt.fallen_before = set(task.fallen_objects(truth))
+        if cfg.stall_rate and stall_rng.uniform() < cfg.stall_rate:
+            attempt.stall_at = frame + draw_frames(cfg.stall_after, stall_rng)
         ended = False
         if cfg.park_rate and not driven and segments and segments[-1].outcome == "completed" \
                 and park_rng.uniform() < cfg.park_rate:
@@ -302,6 +329,10 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
                     ended = True
                     break
                 truth = after
+                if attempt.stall_at is not None and frame >= attempt.stall_at:
+                    attempt.stall_at = None
+                    ended = stall(truth)
+                    break  # replan from where the reset left the arms
         if not ended:
             close("timeout")
     if attempt is not None:

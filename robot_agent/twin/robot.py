@@ -17,6 +17,19 @@ HOME_SPEED_FRACTION = 0.25  # reset_to_home moves at this fraction of the spec's
 HOME_TOLERANCE = 1e-3
 
 
+def reset_path(current: np.ndarray, home: np.ndarray, max_speed: np.ndarray | float,
+               control_hz: float) -> list[np.ndarray]:
+    """The joint targets of a reset to ``home`` from ``current``, one per control period: linear in joint space at
+    ``HOME_SPEED_FRACTION`` of the top speed (empty when already there)."""
+    step = max_speed * HOME_SPEED_FRACTION / control_hz
+    path: list[np.ndarray] = []
+    q = np.asarray(current, dtype=np.float64)
+    while np.abs(home - q).max() > HOME_TOLERANCE:
+        q = q + np.clip(home - q, -step, step)
+        path.append(q)
+    return path
+
+
 class TwinRobot(Robot):
     """A ``TablewareEnv`` as a robot: ``apply_action`` advances the simulation by one control period.
 
@@ -64,15 +77,11 @@ class TwinRobot(Robot):
         """Move smoothly (bounded joint speed, linear in joint space) back to ``spec.home``."""
         with self._lock:
             self._check_open()
-            step = self.spec.max_speed * HOME_SPEED_FRACTION / self.spec.control_hz
             current = self.env.state().astype(np.float64)
-            while True:
-                err = self.spec.home - current
-                if np.abs(err).max() <= HOME_TOLERANCE:
-                    break
-                current = current + np.clip(err, -step, step)
-                self.env.step(current)
-            self._command = current
+            path = reset_path(current, self.spec.home, self.spec.max_speed, self.spec.control_hz)
+            for target in path:
+                self.env.step(target)
+            self._command = path[-1] if path else current
 
     def start_episode(self, scenario: str, seed: int) -> None:
         """Lay out ``scenario``'s layout for ``seed`` with the arms at home."""

@@ -97,6 +97,25 @@ def test_parked_arms_after_a_completion(env: TablewareEnv, vocab: Vocabulary) ->
     assert np.abs(result.states[first[-1]][:6] - home[:6]).max() < 0.1
 
 
+def test_a_stalled_attempt_is_reset_to_home_parked_and_resumed(env: TablewareEnv, vocab: Vocabulary) -> None:
+    # every attempt is cut short 60 frames in by the runtime's reset, parked 20 frames, then resumed
+    cfg = EpisodeConfig(max_steps=500, stall_rate=1.0, stall_after=(60, 60), park_frames=(20, 20))
+    result = run_expert_episode(env, "ordered", 0, vocab=vocab, config=cfg)
+    _check_labels(result, vocab)
+    first = result.segments[0]
+    parked = [t for t, f in enumerate(result.faults) if f == "park"]
+    assert parked and parked[0] == first.start + 60
+    run = [t for t in parked if t < first.end]
+    assert run == list(range(run[0], run[-1] + 1))  # one reset, its frames in a row, under the attempt's label
+    assert {result.subtasks[t] for t in run} == {first.subtask}
+    # the arms reach home (the reset's speed) and stay there, then the expert goes on with the same subtask
+    home = env.spec.home
+    assert np.abs(result.states[run[-1]] - home).max() < 1e-2
+    assert np.abs(result.states[run[-1] + 1] - home).max() < 1e-2
+    assert result.subtasks[run[-1] + 1] == first.subtask
+    assert first.outcome == "completed" and first.end > run[-1] + 1
+
+
 def test_a_cup_knocked_beside_the_subtask_may_lie_until_it_is_done(env: TablewareEnv, vocab: Vocabulary) -> None:
     # seed 0's push (second subtask) with late righting: the attempt goes on to its completion, then the cup
     result = run_expert_episode(env, "fallen", 0, vocab=vocab, config=EpisodeConfig(max_steps=800,
@@ -118,5 +137,7 @@ def test_episode_config_is_validated() -> None:
         EpisodeConfig(park_rate=2.0)
     with pytest.raises(ValueError, match="park_frames"):
         EpisodeConfig(park_frames=(10, 5))
+    with pytest.raises(ValueError, match="stall_rate"):
+        EpisodeConfig(stall_rate=-0.1)
     with pytest.raises(ValueError, match="late_right_rate"):
         EpisodeConfig(late_right_rate=-0.1)

@@ -21,9 +21,10 @@ m the runtime would send and the subtask that follows:
 - a cup knocked over beside a subtask that went on to its completion (``twin collect --late-right``) makes no
   moment of its own: the completion is answered by righting it, as the labels say, and no ``stagnation`` or
   ``alarm`` sample is drawn while it lies;
-- parked arms (frames the twin recorded as ``park``, ``twin collect --park``): every ``park_stride``-th one is a
-  ``stagnation`` sample answered by the subtask the labels name right after the park: after a stagnation reset the
-  runtime shows the arms at home with some goals done.
+- parked arms (frames the twin recorded as ``park``: ``twin collect --park`` after a completion, ``--stall``
+  partway through an attempt that resumes after it): every ``park_stride``-th one is a ``stagnation`` sample
+  answered by the subtask the labels name right after the park: after a stagnation reset the runtime shows the
+  arms at home with some goals done, and perhaps the running one half done.
 
 ``window`` frames on each side of a boundary are samples too: the runtime's frame is never exactly the boundary
 frame. With ``arm_explicit`` the subtasks (answers and memories) are each attempt's recorded arm-explicit phrasing.
