@@ -232,7 +232,8 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
 
     def stall(truth: PrivilegedTruth) -> bool:
         """The runtime's stagnation reset in the middle of the attempt: the arms driven home, then parked a while,
-        every frame labelled ``park``; True when the attempt ended meanwhile (a let-go object fell over)."""
+        every frame labelled ``park``; True when the attempt ended meanwhile (its goal met as the arm withdrew, or
+        an object let go of fell over)."""
         path = reset_path(env.state(), env.spec.home, env.spec.max_speed, env.spec.control_hz)
         hold = draw_frames(cfg.park_frames, stall_rng)
         for target in [*path, *([env.spec.home] * hold)]:
