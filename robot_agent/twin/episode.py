@@ -235,15 +235,8 @@ def run_expert_episode(env: TablewareEnv, scenario: str, seed: int, faults: Faul
         every frame labelled ``park``; True when the attempt ended meanwhile (its goal met as the arm withdrew, or
         an object let go of fell over)."""
         path = reset_path(env.state(), env.spec.home, env.spec.max_speed, env.spec.control_hz)
-        hold = draw_frames(cfg.park_frames, stall_rng)
-        for target in [*path, *([env.spec.home] * hold)]:
-            if frame >= cfg.max_steps:
-                break
-            after = execute(env.state(), truth, np.asarray(target, dtype=np.float64), PARK_FAULT)
-            if after is None:
-                return True
-            truth = after
-        return False
+        targets = np.asarray([*path, *([env.spec.home] * draw_frames(cfg.park_frames, stall_rng))])
+        return drive(truth, min(frame + len(targets), cfg.max_steps), PARK_FAULT, lambda _: (targets, None))
 
     def policy_chunk(policy: PolicyDriver, subtask: str,
                      _: PrivilegedTruth) -> tuple[np.ndarray, dict[str, np.ndarray]]:
